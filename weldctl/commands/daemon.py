@@ -1,10 +1,8 @@
 """`weldctl daemon`: the real-time controller over the drivers named in the configuration."""
 
-import json
 import logging
 import signal
 import sys
-from pathlib import Path
 
 from weldctl.paths import DEFAULT_CELL
 
@@ -20,33 +18,16 @@ def register(subparsers) -> None:
 
 
 def load_gravity(path):
-    """Gravity models from a calibration file: {"sensors": [{"F0", "T0", "G_w", "mass_kg", "com_s"}, x2]}."""
-    import numpy as np
+    """Gravity models from a calibration file written by `weldctl calibrate-ft` (see runtime/calibrate.py)."""
+    from weldctl.runtime.calibrate import load_calibration
 
-    from weldctl.control.gravity import GravityModel
-    from weldctl.errors import ConfigError
-
-    try:
-        data = json.loads(Path(path).read_text())
-        models = []
-        for s in data["sensors"]:
-            models.append(GravityModel(F0=np.array(s["F0"]), T0=np.array(s["T0"]), G_w=np.array(s["G_w"]),
-                                       mass_kg=float(s["mass_kg"]), com_s=np.array(s["com_s"]),
-                                       residual_force_n_rms=float(s.get("residual_force_n_rms", 0.0)),
-                                       residual_torque_nm_rms=float(s.get("residual_torque_nm_rms", 0.0)),
-                                       condition=float(s.get("condition", 1.0))))
-        if len(models) != 2:
-            raise ValueError("needs exactly two sensors")
-        return tuple(models)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ConfigError(f"{path}: not a sensor calibration file ({exc})") from exc
+    return load_calibration(path)
 
 
 def save_gravity(path, models) -> None:
-    fields = ("F0", "T0", "G_w", "mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms", "condition")
-    out = {"sensors": [{f: (getattr(m, f).tolist() if hasattr(getattr(m, f), "tolist") else getattr(m, f))
-                        for f in fields} for m in models]}
-    Path(path).write_text(json.dumps(out, indent=2) + "\n")
+    from weldctl.runtime.calibrate import save_calibration
+
+    save_calibration(path, models)
 
 
 def run(args) -> int:

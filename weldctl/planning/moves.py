@@ -27,14 +27,17 @@ def _run(otg: Ruckig, inp: InputParameter, n: int, max_steps: int = 10_000_000):
 
 
 def joint_move(q_start: np.ndarray, q_goal: np.ndarray, vel_max: np.ndarray, acc_max: np.ndarray,
-               jerk_max: np.ndarray, period_s: float) -> np.ndarray:
+               jerk_max: np.ndarray, period_s: float, min_duration_s: float = 0.0) -> np.ndarray:
     """Rest-to-rest move of all axes at once, sampled at period_s: (K, n). Every axis starts and ends together.
 
-    ruckig's default time synchronisation stretches every axis to the slowest one's duration.
+    ruckig's default time synchronisation stretches every axis to the slowest one's duration (and to
+    min_duration_s, so a move can be synchronised with another one).
     """
     n = len(q_start)
     otg = Ruckig(n, period_s)
     inp = InputParameter(n)
+    if min_duration_s > 0.0:
+        inp.minimum_duration = float(min_duration_s)
     inp.current_position, inp.target_position = list(map(float, q_start)), list(map(float, q_goal))
     inp.current_velocity = inp.current_acceleration = [0.0] * n
     inp.target_velocity = inp.target_acceleration = [0.0] * n
@@ -50,7 +53,7 @@ def pose_to_vec(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
 
 
 def object_move(T_start: np.ndarray, T_goal: np.ndarray, v_max_m_s: float, w_max_rad_s: float,
-                a_max: float, j_max: float, period_s: float) -> np.ndarray:
+                a_max: float, j_max: float, period_s: float, min_duration_s: float = 0.0) -> np.ndarray:
     """A jerk-limited move of the object frame itself: (K, 4, 4) world poses.
 
     ruckig runs on [position; rotation vector relative to the start], so the path is a straight line and
@@ -66,9 +69,105 @@ def object_move(T_start: np.ndarray, T_goal: np.ndarray, v_max_m_s: float, w_max
     inp.max_velocity = [v_max_m_s] * 3 + [w_max_rad_s] * 3
     inp.max_acceleration = [a_max] * 6
     inp.max_jerk = [j_max] * 6
+    if min_duration_s > 0.0:
+        inp.minimum_duration = float(min_duration_s)
     X = _run(otg, inp, 6)
     X[-1] = x1
     T = np.tile(np.eye(4), (len(X), 1, 1))
     T[:, :3, 3] = X[:, :3]
     T[:, :3, :3] = T_start[:3, :3] @ Rotation.from_rotvec(X[:, 3:]).as_matrix()
     return T
+
+
+# Object-space approach while both transfer robots hold the workpiece (`held_move`).
+# Two grasps count as holding one rigid workpiece when robot 2's flange, seen from the object frame that robot
+# 1's flange implies, is this close to the configured grasp: far above a base calibration error (millimetres),
+# far below what an open gripper would leave.
+HELD_TOLERANCE_M = 0.01
+HELD_TOLERANCE_RAD = np.radians(3.0)
+# The object frame's own limits for the approach (the joint limits are checked on the result, and the object
+# limits halved until they hold).
+OBJECT_V_M_S, OBJECT_W_RAD_S, OBJECT_A, OBJECT_J = 0.1, 0.5, 0.5, 5.0
+HELD_RETRIES = 5
+# Robot 2's grasp relation blends to the configured one no faster than this (a base calibration error of a few
+# millimetres then loads the workpiece over a second or so, like the engage ramp, not in one cycle).
+BLEND_V_M_S, BLEND_W_RAD_S = 0.005, 0.02
+
+
+def held_relation(kin, q18: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(T_obj_world from robot 1's flange, robot 2's flange in that object frame, distance m and angle rad of
+    the latter from the configured grasp)."""
+    inv = np.linalg.inv
+    F = [kin.T_base_world[i] @ kin.models[i].fk_flange(q18[6 * i:6 * i + 6]) for i in range(2)]
+    T_obj_w = F[0] @ inv(kin.T_flange_obj[0])
+    rel = inv(T_obj_w) @ F[1]
+    E = inv(kin.T_flange_obj[1]) @ rel
+    angle = float(np.arccos(np.clip(0.5 * (np.trace(E[:3, :3]) - 1.0), -1.0, 1.0)))
+    return T_obj_w, rel, float(np.linalg.norm(E[:3, 3])), angle
+
+
+def is_held(kin, q18: np.ndarray) -> bool:
+    """Do the transfer robots' flanges stand in the closed-chain grasp relation (within the tolerances)?"""
+    _, _, d_m, a_rad = held_relation(kin, q18)
+    return d_m <= HELD_TOLERANCE_M and a_rad <= HELD_TOLERANCE_RAD
+
+
+def held_move(kin, q_start: np.ndarray, q_goal: np.ndarray, vel_max: np.ndarray, acc_max: np.ndarray,
+              jerk_max: np.ndarray, period_s: float) -> np.ndarray:
+    """The approach with the workpiece held: (K, 18) joints.
+
+    ruckig moves the object frame (a straight line and one rotation, jerk-limited) from where robot 1's flange
+    holds it to where q_goal puts it, and both transfer robots follow it through the closed chain (branch-stable
+    analytic IK along the path). Robot 2 keeps the grasp relation it has now, blended on a smoothstep to the
+    configured one, so a base calibration error that preloads the workpiece is neither released nor doubled
+    by the move. The welder, free, makes a joint-space ruckig move of the same duration. The joint velocity and
+    acceleration along the result are checked against every axis's limit; the object limits are halved until
+    they hold. Raises PlanningError naming the robot and sample when the chain cannot follow.
+    """
+    from weldctl.planning.chain import REASONS
+
+    q_start, q_goal = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
+    T0, rel0, d_rel_m, a_rel_rad = held_relation(kin, q_start)
+    T1, _, _, _ = held_relation(kin, q_goal)
+    rel1 = kin.T_flange_obj[1]
+    blend_s = max(d_rel_m / BLEND_V_M_S, a_rel_rad / BLEND_W_RAD_S)
+    scale = 1.0
+    for _ in range(HELD_RETRIES):
+        Tm = object_move(T0, T1, OBJECT_V_M_S * scale, OBJECT_W_RAD_S * scale, OBJECT_A * scale,
+                         OBJECT_J * scale, period_s, min_duration_s=blend_s)
+        weld = joint_move(q_start[12:18], q_goal[12:18], vel_max[12:18], acc_max[12:18], jerk_max[12:18],
+                          period_s, min_duration_s=(len(Tm) - 1) * period_s)
+        if len(weld) > len(Tm):  # the welder is the slower one: stretch the object move to it
+            Tm = object_move(T0, T1, OBJECT_V_M_S * scale, OBJECT_W_RAD_S * scale, OBJECT_A * scale,
+                             OBJECT_J * scale, period_s, min_duration_s=(len(weld) - 1) * period_s)
+        K = len(Tm)
+        weld = np.concatenate([weld, np.repeat(weld[-1:], max(0, K - len(weld)), axis=0)])[:K]
+        u = np.linspace(0.0, 1.0, K)
+        u = u * u * (3.0 - 2.0 * u)
+        rel = np.repeat(rel0[None], K, axis=0)
+        rel[:, :3, 3] += u[:, None] * (rel1[:3, 3] - rel0[:3, 3])
+        dR = Rotation.from_matrix(rel0[:3, :3].T @ rel1[:3, :3]).as_rotvec()
+        rel[:, :3, :3] = rel0[:3, :3] @ Rotation.from_rotvec(u[:, None] * dR).as_matrix()
+        Q = np.empty((K, 18))
+        Q[:, 12:18] = weld
+        for i, T_f_obj in ((0, kin.T_flange_obj[0][None]), (1, rel)):
+            sol = kin.solve_path(i, (kin.T_world_base[i] @ Tm @ T_f_obj)[None], q_start_ref=q_start[6 * i:6 * i + 6])
+            if not sol.ok[0]:
+                raise PlanningError(f"approach with the workpiece held: robot {i + 1} cannot follow the object "
+                                    f"({REASONS[int(sol.reason[0])]} at sample {int(sol.bad_sample[0])} of {K})")
+            Q[:, 6 * i:6 * i + 6] = sol.q_rad[0]
+        for i in range(2):
+            sl = slice(6 * i, 6 * i + 6)
+            for end, q_ref, name in ((0, q_start, "start"), (-1, q_goal, "goal")):
+                if np.abs(Q[end, sl] - q_ref[sl]).max() > 1e-6:
+                    raise PlanningError(f"approach with the workpiece held: robot {i + 1}'s {name} is on another IK "
+                                        f"branch or whole turn than the chain path (max "
+                                        f"{np.abs(Q[end, sl] - q_ref[sl]).max():.3g} rad): use a joint move")
+        Q[0], Q[-1] = q_start, q_goal
+        vel = np.diff(Q, axis=0) / period_s
+        acc = np.diff(vel, axis=0) / period_s
+        if (np.abs(vel) <= vel_max).all() and (np.abs(acc) <= acc_max).all():
+            return Q
+        scale *= 0.5
+    raise PlanningError(f"approach with the workpiece held: joint limits exceeded even at {scale * 2:g} of the "
+                        "object limits")
