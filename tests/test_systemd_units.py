@@ -27,7 +27,8 @@ def test_service_keys(name):
     assert svc["LimitRTPRIO"] == "99"
     assert svc["LimitMEMLOCK"] == "infinity"
     assert svc["User"] == "weldctl" and svc["Group"] == "weldctl"
-    assert svc["ExecStart"] == f"/usr/local/bin/weldctl {UNITS[name]} --config /etc/weldctl/cell.toml"
+    assert svc["ExecStart"].startswith(f"/usr/local/bin/weldctl {UNITS[name]} --config /etc/weldctl/cell.toml")
+    assert "MemoryDenyWriteExecute" not in svc  # numba's JIT writes the code it runs
     for key in ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "ProtectKernelTunables", "ProtectControlGroups"):
         assert svc[key] == "yes", key
     assert svc["ProtectSystem"] == "strict"
@@ -49,3 +50,9 @@ def test_daemon_socket_directory_matches_the_default_ipc_path():
 def test_units_do_not_share_a_runtime_directory():
     dirs = [load(n)["Service"].get("RuntimeDirectory") for n in UNITS]
     assert len(set(dirs)) == len(dirs)  # systemd removes a unit's RuntimeDirectory when that unit stops
+
+
+def test_daemon_loads_its_calibration_from_the_state_directory_and_caches_kernels():
+    svc = load("weldctl.service")["Service"]
+    assert "--gravity /var/lib/weldctl/gravity.json" in svc["ExecStart"] and svc["StateDirectory"] == "weldctl"
+    assert svc["Environment"] == "NUMBA_CACHE_DIR=/var/cache/weldctl" and svc["CacheDirectory"] == "weldctl"

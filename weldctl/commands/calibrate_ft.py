@@ -67,7 +67,8 @@ def calibrate(client, cell, n_poses: int, out_path, max_residual_n=None, max_res
     models = cal.fit(result, **limits)
     cal.save_calibration(out_path, models, extra={"poses": result["poses"]})
     if load:
-        client.call("gravity", sensors=[cal.model_to_plain(m) for m in models])
+        # The daemon uses the models from its next cycle and saves them where it loads them at start.
+        client.call("gravity", sensors=[cal.model_to_plain(m) for m in models], save=True)
     return {"file": str(out_path), "loaded": load, "poses": result["poses"],
             "sensors": [cal.model_to_plain(m) for m in models]}
 

@@ -3,6 +3,7 @@
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from weldctl.paths import DEFAULT_CELL
 
@@ -12,7 +13,8 @@ def register(subparsers) -> None:
     parser.add_argument("--config", default=str(DEFAULT_CELL))
     parser.add_argument("--plan", metavar="DIR", help="a plan written by `weldctl plan --out DIR` (else plan now)")
     parser.add_argument("--socket", help="IPC socket path (default: scheduler.ipc_socket)")
-    parser.add_argument("--gravity", metavar="FILE", help="wrist-sensor calibration JSON (bias, mass, centre)")
+    parser.add_argument("--gravity", metavar="FILE", help="wrist-sensor calibration JSON (bias, mass, centre), "
+                        "written by `weldctl calibrate-ft`; missing = not yet calibrated (a warning)")
     parser.add_argument("--max-cycles", type=int, help="stop after N cycles (tests)")
     parser.set_defaults(func=run)
 
@@ -49,13 +51,16 @@ def run(args) -> int:
     if args.socket:
         cell = replace(cell, scheduler=replace(cell.scheduler, ipc_socket=args.socket))
     plan = Plan.load(args.plan) if args.plan else Planner(cell).plan()
-    gravity = load_gravity(args.gravity) if args.gravity else None
+    # A calibration file that is missing is a cell not yet calibrated (first start: run `weldctl calibrate-ft`,
+    # which saves it here); one that exists but is malformed is a configuration error, and nothing starts.
+    gravity = load_gravity(args.gravity) if args.gravity and Path(args.gravity).exists() else None
     if gravity is None:
-        print("weldctl daemon: warning: no --gravity calibration: wrenches include gripper weight and bias",
-              file=sys.stderr)
+        print(f"weldctl daemon: warning: no wrist-sensor calibration{' at ' + args.gravity if args.gravity else ''}: "
+              "wrenches include gripper weight and bias until `weldctl calibrate-ft` runs", file=sys.stderr)
     sensors = [make_sensor(cell, cell.sensor_for(r.name)) for r in cell.transfer]
     servos = [make_servo_group(cell, r) for r in cell.robots]
     daemon = Daemon(cell, plan, sensors, servos, gravity)
+    daemon.gravity_path = args.gravity  # `gravity` with save=true writes the new calibration here
     notifier = Notifier()
     stop = {"flag": False}
 
@@ -65,7 +70,8 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     server = IpcServer.from_config(cell.scheduler)
-    for cmd in ("status", "stats", "enable", "disable", "approach", "weld", "stop", "reset", "record", "set"):
+    for cmd in ("status", "stats", "enable", "disable", "approach", "weld", "stop", "reset", "record", "set",
+                "calibrate", "calibration", "gravity"):
         server.register(cmd, lambda a, cmd=cmd: daemon.command(cmd, a))
     try:
         daemon.open()
