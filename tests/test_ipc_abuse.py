@@ -25,7 +25,7 @@ import pytest
 
 from weldctl.planning.plan import Planner
 from weldctl.runtime.daemon import Daemon
-from weldctl.runtime.ipc import FRAME_HEADER, IpcClient, IpcServer, encode_frame
+from weldctl.runtime.ipc import FRAME_HEADER, IpcServer, encode_frame
 from weldctl.runtime.lockstep import robot2_start_on_true_base
 from weldctl.scenario import load_scenario
 from weldctl.sim.calibration import simulate_calibration
@@ -39,6 +39,8 @@ BURST_RATE_MIN = 10_000  # requests/s the burst client must offer
 N_HALF = 8  # with the other abusers 14 connections at most: under the 16 slots, with room for a close not yet seen
 N_GARBAGE_FRAMES = 50
 UNLOADED_CYCLES = 400
+QUIET_MAX_CYCLES = 50  # the well-behaved client's worst wait, in daemon cycles (GIL hand-offs between the
+# abuser threads of this process add several cycles; tests/test_runtime_ipc.py bounds the server alone at 2 polls)
 MAX_LOADED_CYCLES = 8000  # 40 s of 5 ms cycles: the load must be over well before
 
 
@@ -171,18 +173,30 @@ class Abuser(threading.Thread):
             self.error = exc
 
 
-def well_behaved(path, stop: threading.Event) -> dict:
-    """Asks for status every 20 ms on one persistent connection; every call must succeed."""
-    replies, worst_s, states = 0, 0.0, set()
-    with IpcClient(path, timeout_s=10.0) as client:
+def well_behaved(path, stop: threading.Event, cycle_now) -> dict:
+    """Asks for status every 20 ms on one persistent connection; every call must succeed. Its latency in
+    daemon cycles: the cycle the status reply reports against the daemon's cycle once the request is in the
+    socket (the server's share of the wait; the thread's own wait for the GIL is not the server's)."""
+    replies, worst_s, worst_cycles, states = 0, 0.0, 0, set()
+    s = _connect(path, timeout_s=10.0)
+    buf = bytearray()
+    try:
         while not stop.is_set():
             t0 = time.monotonic()
-            st = client.call("status")
+            s.sendall(_status_frame(replies))
+            c_sent = cycle_now()
+            reply = _recv_frame(s, buf)
             worst_s = max(worst_s, time.monotonic() - t0)
+            if reply is None or not reply.get("ok") or reply.get("id") != replies:
+                raise AssertionError(f"status call {replies} answered {reply!r}")
+            st = reply["result"]
+            worst_cycles = max(worst_cycles, st["cycle"] - c_sent)
             states.add(st["state"])
             replies += 1
             time.sleep(0.02)
-    return {"replies": replies, "worst_s": worst_s, "states": states}
+    finally:
+        s.close()
+    return {"replies": replies, "worst_s": worst_s, "worst_cycles": worst_cycles, "states": states}
 
 
 def flood(path, n: int) -> dict:
@@ -335,7 +349,7 @@ def _abuse(rig: PacedDaemon, n_burst: int) -> dict:
     rig.compute_us.clear()
     before = dict(rig.server.counters)
     stop_good = threading.Event()
-    good = Abuser("well-behaved", well_behaved, path, stop_good)
+    good = Abuser("well-behaved", well_behaved, path, stop_good, lambda: dm.cycle)
     good.start()
     rig.run_until(lambda: rig.server.n_clients >= 1, 200)  # its connection is held before the flood
 
@@ -375,8 +389,11 @@ def _abuse(rig: PacedDaemon, n_burst: int) -> dict:
 def _assert_accounted(out: dict, n_burst: int, max_clients: int) -> None:
     delta, res = out["delta"], out["res"]
     good = res["well-behaved"]
-    # Every one of its calls was answered (IpcClient raises on a timeout or an error reply, failing the thread).
+    # Every one of its calls was answered (a timeout or an error reply fails the thread),
+    # and within a few cycles: round-robin puts it one frame behind each busy abuser, never behind a backlog
+    # (before round-robin it waited for the burst's whole buffered backlog: seconds).
     assert good["replies"] >= 5 and good["states"] == {"welding"}
+    assert good["worst_cycles"] <= QUIET_MAX_CYCLES, good
     # The flood: the well-behaved client held one slot, so exactly max_clients - 1 were served; every other
     # one was refused (told so, or hung up on before its request was read), each refusal counted.
     fl = res["flood"]

@@ -343,3 +343,127 @@ def test_fuzz_server_never_raises_and_keeps_serving(server, chunks):
     good.close()
     pump(server, n=2)
     assert server.counters["internal_errors"] == 0
+
+
+# ------------------------------------------------------------------------------------------------ fairness
+HANDLER_COST_NS = 50_000  # virtual time one request costs: a 300 us budget serves six per poll
+FAIR_BUDGET_S = 300e-6
+
+
+class VirtualClock:
+    """The server's clock: advances only when a handler runs (HANDLER_COST_NS each)."""
+
+    def __init__(self):
+        self.t_ns = 0
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def handlers(self):
+        def status(args):
+            self.t_ns += HANDLER_COST_NS
+            return "idle"
+
+        return {"status": status}
+
+
+def _try_frame(s, buf: bytearray):
+    """One reply frame if a whole one has arrived (non-blocking), else None."""
+    s.setblocking(False)
+    try:
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    except BlockingIOError:
+        pass
+    finally:
+        s.setblocking(True)
+    if len(buf) >= 4:
+        (n,) = struct.unpack_from(">I", buf)
+        if len(buf) >= 4 + n:
+            body = bytes(buf[4:4 + n])
+            del buf[:4 + n]
+            return msgpack.unpackb(body, raw=False)
+    return None
+
+
+def quiet_client_under_flood(tmp_path, server_cls=IpcServer, n_clients=100, n_flood=3000) -> dict:
+    """n_clients connected; one pipelines n_flood status requests; a quiet one then asks once, and later all
+    the idle ones ask once. Polls (cycles) until each is answered, on the virtual clock."""
+    clock = VirtualClock()
+    srv = server_cls(tmp_path / "fair.sock", clock.handlers(), max_clients=n_clients + 4, clock_ns=clock)
+    srv.open()
+    socks = []
+    try:
+        for _ in range(n_clients):
+            socks.append(connect(srv))
+            srv.poll(FAIR_BUDGET_S)
+        for _ in range(3):
+            srv.poll(FAIR_BUDGET_S)
+        assert srv.n_clients == n_clients
+        flooder, quiet, idle = socks[0], socks[1], socks[2:]
+        flooder.sendall(b"".join(request(i, "status") for i in range(n_flood)))
+        for _ in range(5):
+            srv.poll(FAIR_BUDGET_S)
+        quiet.sendall(request(1, "status"))
+        buf, polls_quiet = bytearray(), 0
+        while polls_quiet < 2000:
+            srv.poll(FAIR_BUDGET_S)
+            polls_quiet += 1
+            reply = _try_frame(quiet, buf)
+            if reply is not None:
+                assert reply == {"id": 1, "ok": True, "result": "idle"}
+                break
+        for i, s in enumerate(idle):
+            s.sendall(request(100 + i, "status"))
+        bufs = [bytearray() for _ in idle]
+        pending, polls_all = set(range(len(idle))), 0
+        while pending and polls_all < 5000:
+            srv.poll(FAIR_BUDGET_S)
+            polls_all += 1
+            for i in list(pending):
+                reply = _try_frame(idle[i], bufs[i])
+                if reply is not None:
+                    assert reply["id"] == 100 + i and reply["ok"]
+                    pending.discard(i)
+        flood_buf, flood_ids = bytearray(), []
+        for _ in range(5000):
+            while (reply := _try_frame(flooder, flood_buf)) is not None:
+                flood_ids.append(reply["id"])
+            if len(flood_ids) == n_flood:
+                break
+            srv.poll(FAIR_BUDGET_S)
+        return {"polls_quiet": polls_quiet, "polls_all_idle": polls_all, "idle_unanswered": len(pending),
+                "flood_in_order": flood_ids == list(range(n_flood)), "requests": srv.counters["requests"],
+                "internal_errors": srv.counters["internal_errors"]}
+    finally:
+        for s in socks:
+            s.close()
+        srv.close()
+
+
+def test_a_quiet_client_is_answered_within_two_polls_while_another_floods(tmp_path):
+    """Round-robin across clients: the flood's backlog of thousands costs a quiet client one frame's wait, and
+    the 98 others asking at once are all answered in the polls their own requests need (two turns per frame
+    each: theirs and the flooder's), long before the flood is through; the flood is still answered, in order."""
+    out = quiet_client_under_flood(tmp_path)
+    per_poll = round(FAIR_BUDGET_S * 1e9 / HANDLER_COST_NS)
+    assert out["polls_quiet"] <= 2, out
+    assert out["idle_unanswered"] == 0 and out["polls_all_idle"] <= -(-2 * 98 // per_poll) + 2, out
+    assert out["flood_in_order"] and out["requests"] == 3000 + 1 + 98 and out["internal_errors"] == 0, out
+
+
+def test_one_client_gets_at_most_max_frames_per_poll(tmp_path):
+    srv = IpcServer(tmp_path / "cap.sock", _handlers(), max_frames_per_poll=5)
+    srv.open()
+    try:
+        s = connect(srv)
+        srv.poll(1.0)
+        s.sendall(b"".join(request(i, "status") for i in range(23)))
+        served = [srv.poll(1.0) for _ in range(6)]
+        assert served == [5, 5, 5, 5, 3, 0]  # the unparsed rest carried over, nothing lost
+        assert [recv_frame(s, srv)["id"] for _ in range(23)] == list(range(23))
+    finally:
+        srv.close()

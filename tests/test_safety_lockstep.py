@@ -5,7 +5,9 @@ cycles into the seam, injects its fault and runs until the daemon has latched it
 - detection within the stated number of cycles of the injection;
 - the stop done within the stated time (the daemon latched `fault` and every plant axis is at rest);
 - every robot stopped together: the relative pose of the two transfer TCPs in the plant moved with the one
-  the commands asked for (FK of the commanded joints), to within 0.1 mm and 0.1 mrad;
+  the daemon's commands asked for (FK of the joints it SENT, the faulted axes' too: a drive that ignores its
+  command shows up as drift), to within 0.1 mm and 0.1 mrad; the torch's pose relative to transfer1's TCP is
+  measured the same way (figure `torch_drift_mm`, the torch must not hit the seam while the arc is off);
 - the plant's internal force stayed below max_internal_force_n during the stop;
 - the arc was off from the detection cycle on, before the motion stopped.
 The figures are collected into FIGURES and printed at the end (docs/SAFETY.md quotes them).
@@ -58,15 +60,17 @@ class Rig:
         self.q_prev = self.plant.q_fb_rad.copy()
         self.log: list[dict] = []
 
-    def rel_plant(self) -> np.ndarray:
-        return np.linalg.inv(self.plant.T_tcp_world(0)) @ self.plant.T_tcp_world(1)
+    def rel_plant(self, i: int = 1) -> np.ndarray:
+        """Robot i's actual TCP relative to transfer1's (i = 1: the closed chain; i = 2: the torch)."""
+        return np.linalg.inv(self.plant.T_tcp_world(0)) @ self.plant.T_tcp_world(i)
 
-    def rel_cmd(self) -> np.ndarray:
-        """The relative TCP pose the drives' targets ask for, on the robots' TRUE bases (as the plant has them):
-        it differs from the realised one only by servo lag and a robot that does not follow."""
-        kin, q = self.kin, np.concatenate([g.target_rad for g in self.servos])
-        T = [self.T_base_true[i] @ kin.models[i].fk_flange(q[6 * i:6 * i + 6]) @ kin.T_tcp_flange[i]
-             for i in range(2)]
+    def rel_cmd(self, i: int = 1) -> np.ndarray:
+        """The same relative pose from the joints the daemon sent, on the robots' TRUE bases (as the plant has
+        them): it differs from the realised one by servo lag and by a drive that does not follow its command.
+        (A drive's own target would hide the latter: a faulted drive's target is where it stands.)"""
+        kin, q = self.kin, self.daemon.q_sent
+        T = [(self.T_base_true[r] if r < 2 else kin.T_base_world[r]) @ kin.models[r].fk_flange(q[6 * r:6 * r + 6])
+             @ kin.T_tcp_flange[r] for r in (0, i)]
         return np.linalg.inv(T[0]) @ T[1]
 
     def run(self, n=1, until=None, limit=4000):
@@ -75,7 +79,8 @@ class Rig:
             d = self.daemon
             self.log.append({"cycle": d.cycle - 1, "state": d.state, "arc": d.arc_on,
                              "f_int": self.plant.internal_force_n(), "rel": self.rel_plant(),
-                             "rel_cmd": self.rel_cmd(), "speed": float(np.abs(self.plant.qd_fb_rad_s).max())})
+                             "rel_cmd": self.rel_cmd(), "torch": self.rel_plant(2), "torch_cmd": self.rel_cmd(2),
+                             "speed": float(np.abs(self.plant.qd_fb_rad_s).max())})
             if until and until(d):
                 return i + 1
         if until:
@@ -126,7 +131,7 @@ def run_fault(rig: Rig, name: str, inject, *, source: str, detect_cycles: int, c
     d = rig.daemon
     lim = d.cell.safety
     c0 = d.cycle
-    rel0, relc0 = rig.rel_plant(), rig.rel_cmd()
+    rel0, relc0, torch0, torchc0 = rig.rel_plant(), rig.rel_cmd(), rig.rel_plant(2), rig.rel_cmd(2)
     inject(rig)
     rig.run(until=lambda d: d.fault is not None, limit=detect_cycles + 5)
     detected = d.fault.cycle - c0
@@ -136,12 +141,14 @@ def run_fault(rig: Rig, name: str, inject, *, source: str, detect_cycles: int, c
     drift = [_pose_delta(rel0, r["rel"], relc0, r["rel_cmd"]) for r in stop_log]
     drift_m = max(x for x, _ in drift)
     drift_rad = max(x for _, x in drift)
+    torch_m = max(_pose_delta(torch0, r["torch"], torchc0, r["torch_cmd"])[0] for r in stop_log)
     f_max = max(r["f_int"] for r in stop_log)
     stop_time_s = (rest_cycle - d.fault.cycle + 1) * d.period_s
     decel_s = lim.drive_fault_decel_s + 0.05 if category == 1 else lim.stop_decel_s  # + the settle before power off
     stated_s = stop_s if stop_s is not None else decel_s + 0.1
     fig = {"source": d.fault.source, "detect_cycles": detected, "stop_s": round(stop_time_s, 3),
            "drift_mm": round(drift_m * 1e3, 4), "drift_mrad": round(drift_rad * 1e3, 4),
+           "torch_drift_mm": round(torch_m * 1e3, 4),
            "f_int_max_n": round(f_max, 2), "category": d.fault.category, "message": d.fault.message}
     FIGURES[name] = fig
     assert d.fault.source.startswith(source), fig
@@ -177,7 +184,13 @@ CASES = {
     "collision input": (lambda r: r.dio.set_input(0, True), "collision", 1, 2),
     "overruns 3 in a row": (lambda r: _overruns(r, 3), "overrun", 3, 2),
     "operator stop": (lambda r: r.daemon.command("stop"), "operator", 0, 2),
+    # A faulted drive takes no more commands and stops on its own; every other axis follows it along the path.
+    "drive fault (transfer1)": (lambda r: r.servos[0].fault_axis(0), "drive transfer1.j1", 1, 1),
+    "drive fault (transfer2)": (lambda r: r.servos[1].fault_axis(0), "drive transfer2.j1", 1, 1),
     "drive fault (welder)": (lambda r: r.servos[2].fault_axis(1), "drive welder.j2", 1, 1),
+    "drive fault (transfer2, wrist j4)": (lambda r: r.servos[1].fault_axis(3), "drive transfer2.j4", 1, 1),
+    "drive fault (transfer1, all six)": (lambda r: setattr(r.servos[0], "injected_fault", True),
+                                         "drive transfer1.j1", 1, 1),
     "drive EMCY (transfer1)": (lambda r: r.servos[0].inject_emcy(3, 0x8130), "drive transfer1.j4", 1, 1),
     "frozen TPDO (welder)": (lambda r: setattr(r.servos[2], "frozen", True), "drive welder", 8, 1),
     "welder axis blocked (torch)": (lambda r: r.servos[2].blocked_axes.__setitem__(0, True), "torch", 400, 2),
@@ -205,15 +218,21 @@ def test_fault_stops_every_robot_together(welding, name):
     run_fault(welding, name, inject, source=source, detect_cycles=detect, category=category)
 
 
-def test_drive_fault_on_a_transfer_robot_stops_the_others_fast_and_keeps_the_force_below_its_limit(welding):
-    """A transfer axis that stops dead cannot follow the path: the others stop over drive_fault_decel_s.
-
-    The grasp drift is then the distance the others still travel (measured, not zero); the internal force
-    must stay below its limit and the drives end disabled.
-    """
-    fig = run_fault(welding, "drive fault (transfer2)", lambda r: r.servos[1].fault_axis(0),
-                    source="drive transfer2.j1", detect_cycles=1, category=1, together=False)
-    assert fig["drift_mm"] < 2.0, fig
+def test_a_drive_fault_is_followed_not_outrun(welding):
+    """The faulted transfer2 joint 1 holds where it stands; the seam index goes no further than that axis went
+    (it moved at -0.2 rad/s: an S-curve over drive_fault_decel_s would have gone ~20 samples on), every robot
+    ends on the path at one index, and the torch stayed with the workpiece."""
+    rig = welding
+    d = rig.daemon
+    k_trip = d.cs.k
+    fig = run_fault(rig, "drive fault (transfer2) followed", lambda r: r.servos[1].fault_axis(0),
+                    source="drive transfer2.j1", detect_cycles=1, category=1)
+    assert abs(d.cs.k_frac - k_trip) < 3.0, (d.cs.k_frac, k_trip)
+    assert fig["torch_drift_mm"] < 0.1, fig
+    # Every axis rests where the path (shifted by the frozen corrections) puts it at the final index.
+    k = d.cs.k_frac
+    q_want = d.follow.q_off + d.ctrl.q_plan[int(k)] + (k - int(k)) * (d.ctrl.q_plan[int(k) + 1] - d.ctrl.q_plan[int(k)])
+    assert np.abs(rig.plant.q_fb_rad - q_want).max() < 2e-5
 
 
 def test_a_second_fault_keeps_the_first_cause_and_escalates_to_disable(welding):

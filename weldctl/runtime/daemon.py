@@ -14,16 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from weldctl.config import Cell
+from weldctl.control import stop as follow_stop
 from weldctl.control.cycle import ENGAGING, HOLD, RELEASING, STOPPING, WELDING, Controller, CycleInputs
 from weldctl.control.gravity import GravityModel
 from weldctl.control.wrench import split_into
 from weldctl.drivers.base import AxisCommand
 from weldctl.drivers.cia402 import DriveState
-from weldctl.errors import DriverError, WeldctlError
+from weldctl.errors import DriverError, PlanningError, WeldctlError
 from weldctl.planning.chain import CellKinematics
-from weldctl.planning.moves import joint_move
+from weldctl.planning.moves import held_move, is_held, joint_move
 from weldctl.planning.plan import Plan
-from weldctl.runtime import safety
+from weldctl.runtime import calibrate, safety
 from weldctl.runtime.safety import Limits, MonitorState, Trip
 from weldctl.runtime.stats import (
     CHECK,
@@ -38,15 +39,16 @@ from weldctl.runtime.stats import (
     CycleStats,
 )
 
-STATES = ("disabled", "enabling", "enabled", "moving", "ready", "engaging", "welding", "releasing",
+STATES = ("disabled", "enabling", "enabled", "calibrating", "moving", "ready", "engaging", "welding", "releasing",
           "stopping", "fault")
 # Which commands each state accepts; anything else is refused with a message naming the state.
 ACCEPTS = {
-    "disabled": {"enable"},
+    "disabled": {"enable", "gravity"},
     "enabling": {"disable", "stop"},
-    "enabled": {"approach", "disable", "stop"},
+    "enabled": {"approach", "calibrate", "gravity", "disable", "stop"},
+    "calibrating": {"stop"},
     "moving": {"stop"},
-    "ready": {"weld", "approach", "disable", "stop"},
+    "ready": {"weld", "approach", "gravity", "disable", "stop"},
     "engaging": {"stop"},
     "welding": {"stop"},
     "releasing": {"stop"},
@@ -54,6 +56,7 @@ ACCEPTS = {
     "fault": {"reset"},
 }
 ENABLE_TIMEOUT_CYCLES = 400
+_OP_ENABLED = int(DriveState.OPERATION_ENABLED)
 # A category 1 stop holds the last command this long (50 ms) so the servos settle before the drives go off.
 STOP_SETTLE_CYCLES = 10
 
@@ -131,8 +134,13 @@ class Daemon:
         self.torch_error_m = 0.0
         self.move_f = 0.0  # fractional index into the joint move while it decelerates
         self.move_stop = None  # (i0, v0, T_s, t_s) of a stop during a joint move
+        self.follow = follow_stop.FollowState(n)  # a drive-fault stop following the faulted axes
         lim = lambda key: np.concatenate([np.array(getattr(r.joints, key)) for r in cell.robots])
         self.vel_max, self.acc_max, self.jerk_max = lim("vel_max_rad_s"), lim("acc_max_rad_s2"), lim("jerk_max_rad_s3")
+        self.lim_pos_min, self.lim_pos_max = lim("pos_min_rad"), lim("pos_max_rad")
+        self.cal: calibrate.CalibrationRun | None = None  # the last wrist-sensor calibration run
+        self.approach_mode = ""  # "object" (workpiece held, closed chain) or "joint" (free robots)
+        self.gravity_path: str | None = None  # where `gravity` with save=true writes the calibration
 
     # ------------------------------------------------------------------ setup (may block)
     def open(self) -> None:
@@ -173,6 +181,10 @@ class Daemon:
             return self.record_command(args or {})
         if cmd == "set":
             return self.set_command(args or {})
+        if cmd == "calibration":
+            if self.cal is None:
+                raise WeldctlError("calibration: no calibration run since the daemon started")
+            return self.cal.result(self.kin)
         if cmd not in ACCEPTS[self.state]:
             raise WeldctlError(f"{cmd} refused in state {self.state}")
         if cmd == "enable":
@@ -183,11 +195,31 @@ class Daemon:
             self.state = "disabled"
         elif cmd == "approach":
             q_goal = self.plan.q[0]
-            self.move = joint_move(self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max, self.jerk_max,
-                                   self.period_s)
+            # Holding the workpiece (the flanges stand in the grasp relation), the move is made in object space
+            # through the closed chain; free robots make one synchronised joint-space move.
+            self.approach_mode = "object" if is_held(self.kin, self.q_cmd) else "joint"
+            try:
+                if self.approach_mode == "object":
+                    self.move = held_move(self.kin, self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max,
+                                          self.jerk_max, self.period_s)
+                else:
+                    self.move = joint_move(self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max, self.jerk_max,
+                                           self.period_s)
+            except PlanningError as exc:
+                raise WeldctlError(f"approach refused: {exc}") from None
             self.move_i = 0
             self.move_stop = None
             self.state = "moving"
+        elif cmd == "calibrate":
+            self.cal = calibrate.CalibrationRun(
+                calibrate.validate_poses((args or {}).get("poses"), self.q_cmd, self.lim_pos_min, self.lim_pos_max),
+                self.q_cmd, self.vel_max, self.acc_max, self.jerk_max, self.period_s)
+            self.state = "calibrating"
+        elif cmd == "gravity":
+            models = calibrate.models_from_plain(args or {}, "gravity")
+            self.set_gravity(models)
+            if (args or {}).get("save") and self.gravity_path:
+                calibrate.save_calibration(self.gravity_path, models)  # a few hundred us, never while welding
         elif cmd == "weld":
             self.cs = self.ctrl.new_state()
             self.cs.phase = ENGAGING
@@ -199,8 +231,14 @@ class Daemon:
             self._disable_all()
             self.q_hold[:] = self.q_fb
             self.mon = MonitorState(self.lim, len(self.servos))
+            self.follow.active = False
             self.state = "disabled"
         return self.status()
+
+    def set_gravity(self, models) -> None:
+        """Use new wrist-sensor models (bias, gripper weight and centre) from the next cycle on."""
+        self.gravity = tuple(models)
+        self.ctrl.set_gravity(self.gravity)
 
     def record_command(self, args: dict) -> dict:
         """Start (`path`) or stop (no path) a telemetry file, written by a child process."""
@@ -259,6 +297,8 @@ class Daemon:
                 self.stop_category = 1
                 if self.state == "fault":
                     self._disable_all()
+                elif not self.follow.active:
+                    self._begin_follow(self.limits.drive_fault_decel_s)
             return
         self.stop_category = t.category
         self.stop_started_cycle = self.cycle
@@ -271,7 +311,47 @@ class Daemon:
         elif self.state == "moving":
             self.move_stop = (float(self.move_i), 1.0, decel_s, 0.0)
             self.state = "stopping"
+        elif self.state == "calibrating" and self.cal.move is not None:
+            # The calibration move in progress decelerates along its own samples, like an approach.
+            self.move, self.move_i = self.cal.move, self.cal.move_i
+            self.move_stop = (float(self.move_i), 1.0, decel_s, 0.0)
+            self.state = "stopping"
         else:
+            self._enter_fault()
+        if t.category == 1 and self.state == "stopping":
+            self._begin_follow(decel_s)
+
+    def _begin_follow(self, decel_s: float) -> None:
+        """A drive that takes no commands stops on its own: every axis follows it along the path it was on
+        (`weldctl.control.stop`), from this cycle's write on. Without an axis to follow (an EMCY, a stale TPDO)
+        the S-curve stop just begun goes on. RT-safe."""
+        fs = self.follow
+        if not follow_stop.not_following([g.fb for g in self.servos], fs.mask, _OP_ENABLED):
+            return
+        if self.move_stop is not None:
+            i0, v0, T_s, t_s = self.move_stop
+            path = self.move
+            k = follow_stop.s_curve_index(i0, v0, T_s, t_s, self.period_s)
+        else:
+            cs = self.cs
+            path, k, v0, T_s, t_s = self.ctrl.q_plan, cs.k_frac, cs.stop_v0, cs.stop_T_s, cs.stop_t_s
+        u = min(1.0, t_s / T_s)
+        follow_stop.begin(self.follow, path, k, v0 * (1.0 - 3.0 * u * u + 2.0 * u ** 3), decel_s, self.q_cmd)
+        self.q_cmd[:] = follow_stop.step(fs, self.q_fb, self.period_s)
+
+    def _follow(self) -> None:
+        """One cycle of the follow stop; done once the path index has been still for STOP_SETTLE_CYCLES, or
+        after the S-curve's time plus that settle at most. RT-safe."""
+        fs = self.follow
+        follow_stop.not_following([g.fb for g in self.servos], fs.mask, _OP_ENABLED)  # another axis may go
+        self.q_cmd[:] = follow_stop.step(fs, self.q_fb, self.period_s)
+        if self.move_stop is None:
+            self.cs.k_frac = fs.k
+        if follow_stop.at_rest(fs, STOP_SETTLE_CYCLES) or fs.t_s >= fs.T_s + STOP_SETTLE_CYCLES * self.period_s:
+            fs.active = False
+            if self.move_stop is None:
+                self.cs.phase = HOLD
+            self.move_stop = None
             self._enter_fault()
 
     def _enter_fault(self) -> None:
@@ -342,6 +422,11 @@ class Daemon:
                 self.trip("drives", f"enable timed out after {ENABLE_TIMEOUT_CYCLES} cycles: {stuck}")
         elif s in ("enabled", "ready"):
             self.q_cmd[:] = self.q_hold
+        elif s == "calibrating":
+            self.q_cmd[:] = self.cal.step(self.q_fb, self.ft, self.ft_fresh)
+            if self.cal.done:
+                self.q_hold[:] = self.q_cmd
+                self.state = "enabled"
         elif s == "moving":
             self.move_i = min(self.move_i + 1, len(self.move) - 1)
             self.q_cmd[:] = self.move[self.move_i]
@@ -377,7 +462,9 @@ class Daemon:
         elif s == "stopping":
             self.arc_on = False
             self.stop_cycles += 1
-            if self.move_stop is not None:
+            if self.follow.active:
+                self._follow()
+            elif self.move_stop is not None:
                 self._stop_move()
             else:
                 cs, ctrl = self.cs, self.ctrl
@@ -455,13 +542,15 @@ class Daemon:
     def _check_command(self) -> None:
         """The command about to be sent: within position, velocity, acceleration and jerk limits, or rejected
         and replaced by the last one braked at the acceleration limits. RT-safe."""
-        t = safety.check_command(self.mon, self.lim, self.q_cmd, self.cycle)
+        # Following a faulted drive, the command decelerates as hard as that drive's own fault reaction (the
+        # servos all do the same thing): position and velocity are still checked, acceleration and jerk not.
+        t = safety.check_command(self.mon, self.lim, self.q_cmd, self.cycle, max_order=1 if self.follow.active else 3)
         if t is None:
             return
         self.trip(t)
         safety.substitute_command(self.mon, self.lim, self._q_sub)
         self.q_cmd[:] = self._q_sub
-        if self.state == "stopping" and self.move_stop is None:
+        if self.state == "stopping" and self.move_stop is None and not self.follow.active:
             # The controller's stop continues from what was really sent.
             self.cs.q_cmd[:] = self._q_sub
             self.cs.v_cmd[:] = self.mon.v_prev
@@ -528,6 +617,8 @@ class Daemon:
                      "done_cycle": self.stop_done_cycle, "arc_off_cycle": self.arc_off_cycle,
                      "drives_disabled": self.drives_disabled},
             "torch_error_m": self.torch_error_m,
+            "calibration": None if self.cal is None else self.cal.progress(),
+            "approach_mode": self.approach_mode,
             "inputs": int(self.inputs_mask),
             "cycle": self.cycle,
             "arc": self.arc_on,

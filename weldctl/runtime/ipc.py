@@ -10,6 +10,14 @@ oversized message before buffering it and keeps the stream in step after a malfo
 The server has no threads: the daemon calls `poll(budget_s)` from its publish stage; one call accepts, reads,
 decodes, dispatches and writes until the budget is spent, leaving the rest for the next cycle. Every socket
 is non-blocking, every buffer is bounded, and nothing a client sends can make `poll()` raise.
+
+Fairness: each poll first does the cheap I/O (accept, flush, one bounded read per readable client), then
+serves requests round-robin, one frame per turn, over a queue of clients holding complete frames that
+persists across polls: a client the budget did not reach keeps its place and is first in the next poll, so
+a client with a backlog of thousands of requests delays a quiet one by at most one frame per other busy
+client. A client gets at most `max_frames_per_poll` frames per poll (its unparsed rest stays buffered and
+it queues again next poll), and one that never reads its replies is dropped when `max_output_bytes` of them
+are queued.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import socket
 import stat
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -33,6 +42,9 @@ FRAME_HEADER = struct.Struct(">I")
 MAX_ITEMS = 4096  # longest array / map a request may hold
 MAX_DEPTH = 8  # deepest nesting of containers inside "args"
 MAX_CMD_LEN = 64
+# Frames one client may have served in one poll (the round-robin turns are one frame each): bounds what one
+# client costs a cycle while leaving a lone burst its throughput (the budget binds long before this).
+MAX_FRAMES_PER_POLL = 16
 SOCKET_MODE = 0o660
 RECV_CHUNK = 65536
 REQUEST_KEYS = frozenset(("id", "cmd", "args"))
@@ -101,7 +113,7 @@ def decode_request(body: bytes, max_items: int = MAX_ITEMS, max_depth: int = MAX
 
 
 class _Client:
-    __slots__ = ("sock", "fd", "inbuf", "outbuf", "eof")
+    __slots__ = ("sock", "fd", "inbuf", "outbuf", "eof", "queued", "turns", "poll_id")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -109,6 +121,9 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.eof = False
+        self.queued = False  # in the server's round-robin queue
+        self.turns = 0  # frames served in poll number poll_id
+        self.poll_id = -1
 
 
 class IpcServer:
@@ -129,6 +144,7 @@ class IpcServer:
         max_output_bytes: int | None = None,
         max_items: int = MAX_ITEMS,
         max_depth: int = MAX_DEPTH,
+        max_frames_per_poll: int = MAX_FRAMES_PER_POLL,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.path = Path(path)
@@ -144,7 +160,11 @@ class IpcServer:
         self._inode = None
         self._poller = select.poll()
         self._clients: dict[int, _Client] = {}
-        self._backlog: list[int] = []  # clients holding complete frames left over when a budget ran out
+        self.max_frames_per_poll = max(1, int(max_frames_per_poll))
+        # Round-robin queue of clients with work (a complete frame, an oversized header, or EOF to act on);
+        # it outlives a poll, so a client the budget did not reach is served first next time.
+        self._queue: deque[_Client] = deque()
+        self._poll_id = 0
         self._packer = msgpack.Packer(use_bin_type=True)
         self.counters = dict.fromkeys(
             ("accepted", "rejected", "malformed", "oversized", "disconnects", "requests", "responses",
@@ -246,17 +266,15 @@ class IpcServer:
     def _poll(self, deadline_ns: int) -> int:
         if self._listener is None:
             return 0
-        served = 0
-        backlog, self._backlog = self._backlog, []
-        for fd in backlog:
-            client = self._clients.get(fd)
-            if client is not None:
-                served += self._serve_frames(client, deadline_ns)
+        self._poll_id += 1
+        # I/O first (cheap and bounded: one recv per readable client), so every client with a request is
+        # in the queue before any handler runs. A client that hung up with nothing complete left goes now,
+        # and only then are new connections accepted, into the slots this poll freed.
+        listener_fd = self._listener.fileno()
+        accept = False
         for fd, events in self._poller.poll(0):
-            if self._clock_ns() >= deadline_ns:
-                break
-            if self._listener is not None and fd == self._listener.fileno():
-                self._accept(deadline_ns)
+            if fd == listener_fd:
+                accept = True
                 continue
             client = self._clients.get(fd)
             if client is None:
@@ -266,8 +284,82 @@ class IpcServer:
             if events & (select.POLLIN | select.POLLHUP | select.POLLERR | select.POLLNVAL):
                 if not self._read(client):
                     continue
-                served += self._serve_frames(client, deadline_ns)
+                if client.eof and not self._has_frame(client):
+                    self._flush(client)
+                    self._drop(client)
+                    continue
+                self._enqueue(client)
+        if accept and self._listener is not None and self._clock_ns() < deadline_ns:
+            self._accept(deadline_ns)
+        return self._serve_round_robin(deadline_ns)
+
+    def _has_frame(self, client: _Client) -> bool:
+        """A complete frame, or a header already known to be oversized, is at the front of its input."""
+        buf = client.inbuf
+        if len(buf) < FRAME_HEADER.size:
+            return False
+        (n,) = FRAME_HEADER.unpack_from(buf, 0)
+        return n > self.max_message_bytes or len(buf) >= FRAME_HEADER.size + n
+
+    def _enqueue(self, client: _Client) -> None:
+        if not client.queued and (client.eof or self._has_frame(client)):
+            client.queued = True
+            self._queue.append(client)
+
+    def _serve_round_robin(self, deadline_ns: int) -> int:
+        """One frame per turn over the queue until the budget is spent or nobody has a frame; a client at its
+        per-poll cap waits, in order, for the next poll. At least one turn is taken even when the I/O already
+        used the budget, so the queue always advances. Returns the requests answered."""
+        served = 0
+        queue, pid = self._queue, self._poll_id
+        capped: list[_Client] = []
+        turns = 0
+        while queue:
+            if turns and self._clock_ns() >= deadline_ns:
+                break
+            client = queue.popleft()
+            client.queued = False
+            if self._clients.get(client.fd) is not client:
+                continue  # dropped meanwhile
+            if client.poll_id != pid:
+                client.poll_id, client.turns = pid, 0
+            if client.turns >= self.max_frames_per_poll:
+                capped.append(client)
+                continue
+            client.turns += 1
+            turns += 1
+            served += self._serve_one(client)
+            if self._clients.get(client.fd) is client:
+                self._enqueue(client)
+        for client in capped:
+            if self._clients.get(client.fd) is client:
+                self._enqueue(client)
         return served
+
+    def _serve_one(self, client: _Client) -> int:
+        """Handle the client's first frame (or its oversized header, or its EOF once nothing complete is left);
+        1 if a request was answered."""
+        if self._has_frame(client):
+            buf = client.inbuf
+            (n,) = FRAME_HEADER.unpack_from(buf, 0)
+            if n > self.max_message_bytes:
+                self.counters["oversized"] += 1
+                self._reply_error(client, None, f"message of {n} bytes above limit {self.max_message_bytes}")
+                self._flush(client)
+                self._drop(client)
+                return 0
+            end = FRAME_HEADER.size + n
+            body = bytes(buf[FRAME_HEADER.size:end])
+            del buf[:end]
+            self._handle(client, body)
+            if self._clients.get(client.fd) is client and client.eof and not self._has_frame(client):
+                self._flush(client)
+                self._drop(client)
+            return 1
+        if client.eof:  # peer shut down its side: what it asked is answered, then it goes
+            self._flush(client)
+            self._drop(client)
+        return 0
 
     def _accept(self, deadline_ns: int) -> None:
         while self._clock_ns() < deadline_ns:
@@ -308,36 +400,6 @@ class IpcServer:
             return True
         client.inbuf += data
         return True
-
-    def _serve_frames(self, client: _Client, deadline_ns: int) -> int:
-        served = 0
-        buf = client.inbuf
-        while True:
-            if len(buf) < FRAME_HEADER.size:
-                break
-            (n,) = FRAME_HEADER.unpack_from(buf, 0)
-            if n > self.max_message_bytes:
-                self.counters["oversized"] += 1
-                self._reply_error(client, None, f"message of {n} bytes above limit {self.max_message_bytes}")
-                self._flush(client)
-                self._drop(client)
-                return served
-            end = FRAME_HEADER.size + n
-            if len(buf) < end:
-                break
-            if self._clock_ns() >= deadline_ns:
-                self._backlog.append(client.fd)
-                return served
-            body = bytes(buf[FRAME_HEADER.size:end])
-            del buf[:end]
-            self._handle(client, body)
-            served += 1
-            if self._clients.get(client.fd) is not client:
-                return served
-        if client.eof:
-            self._flush(client)
-            self._drop(client)
-        return served
 
     def _handle(self, client: _Client, body: bytes) -> None:
         try:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from weldctl.config import Cell
@@ -93,6 +94,147 @@ class Limits:
             robot_names=tuple(r.name for r in cell.robots))
 
 
+# ---------------------------------------------------------------------------- compiled per-axis checks
+# The checks below run every cycle over 18 axes; as chains of small numpy calls (~1 us each on the target
+# box) they cost ~45 us a cycle, as loops compiled by numba ~1 us per call. Each returns where the first
+# (or worst) offender is; the Python side builds the Trip and its message only when one trips. Same IEEE
+# arithmetic as the numpy expressions they replace (no fastmath); tests/test_safety_kernels.py checks them
+# against that numpy code on seeded random inputs.
+_DRIVE_FAULT, _DRIVE_STATE, _DRIVE_EMCY, _DRIVE_STALE = 1, 2, 3, 4
+_CMD_POSITION, _CMD_VELOCITY, _CMD_ACCELERATION, _CMD_JERK = 1, 2, 3, 4
+_FORCE_INTERNAL, _FORCE_EXTERNAL, _FORCE_TORQUE = 1, 2, 3
+
+
+@numba.njit(cache=True)
+def _drives_kernel(state, fault, age, emcy_count, emcy_seen, expect_enabled, tpdo_timeout, op_enabled):
+    """One servo group: takes in the new EMCYs; returns code * 64 + axis of its first trip, or -1."""
+    n = state.size
+    new_emcy = -1
+    for i in range(n):
+        c = np.int64(emcy_count[i])
+        if new_emcy < 0 and c - emcy_seen[i] > 0:
+            new_emcy = i
+        emcy_seen[i] = c
+    if not expect_enabled:
+        return -1
+    for i in range(n):
+        if fault[i]:
+            return _DRIVE_FAULT * 64 + i
+    for i in range(n):
+        if state[i] != op_enabled:
+            return _DRIVE_STATE * 64 + i
+    if new_emcy >= 0:
+        return _DRIVE_EMCY * 64 + new_emcy
+    a = 0
+    for i in range(1, n):
+        if age[i] > age[a]:
+            a = i
+    if np.int64(age[a]) > tpdo_timeout:
+        return _DRIVE_STALE * 64 + a
+    return -1
+
+
+@numba.njit(cache=True)
+def _following_kernel(q_sent, q_fb, err_max):
+    """The first axis whose |q_sent - q_fb| exceeds its limit, or -1."""
+    for i in range(q_sent.size):
+        if abs(q_sent[i] - q_fb[i]) > err_max[i]:
+            return i
+    return -1
+
+
+@numba.njit(cache=True)
+def _worst_over(x, x_max, rtol):
+    """-1 if no |x| exceeds x_max (1 + rtol), else the axis of the largest |x| / x_max (the first of ties)."""
+    over = False
+    for i in range(x.size):
+        if abs(x[i]) > x_max[i] * (1.0 + rtol):
+            over = True
+            break
+    if not over:
+        return -1
+    a = 0
+    r = abs(x[0]) / x_max[0]
+    for i in range(1, x.size):
+        ri = abs(x[i]) / x_max[i]
+        if ri > r:
+            a, r = i, ri
+    return a
+
+
+@numba.njit(cache=True)
+def _command_kernel(q, q_prev, v_prev, a_prev, n_sent, pos_min, pos_max, vel_max, acc_max, jerk_max, dt, rtol,
+                    max_order, v, acc, jerk):
+    """Position (finite and within limits), then velocity, acceleration, jerk against the history; returns
+    code * 64 + axis of the trip, or -1 after taking the command into the history. v, acc, jerk: scratch."""
+    n = q.size
+    for i in range(n):
+        if not (q[i] >= pos_min[i] and q[i] <= pos_max[i]):  # a NaN fails both
+            return _CMD_POSITION * 64 + i
+    if n_sent >= 1:
+        for i in range(n):
+            v[i] = (q[i] - q_prev[i]) / dt
+        a = _worst_over(v, vel_max, rtol)
+        if a >= 0:
+            return _CMD_VELOCITY * 64 + a
+        for i in range(n):
+            acc[i] = (v[i] - v_prev[i]) / dt
+        if n_sent >= 2 and max_order >= 2:
+            a = _worst_over(acc, acc_max, rtol)
+            if a >= 0:
+                return _CMD_ACCELERATION * 64 + a
+        if n_sent >= 3 and max_order >= 3:
+            for i in range(n):
+                jerk[i] = (acc[i] - a_prev[i]) / dt
+            a = _worst_over(jerk, jerk_max, rtol)
+            if a >= 0:
+                return _CMD_JERK * 64 + a
+        for i in range(n):
+            a_prev[i] = acc[i]
+            v_prev[i] = v[i]
+    for i in range(n):
+        q_prev[i] = q[i]
+    return -1
+
+
+@numba.njit(cache=True)
+def _forces_kernel(h_meas, h_int_obj, h_ext_obj, h_ext_des, max_int, max_ext, max_torque, out):
+    """out = [|f_int|, |f_ext - f_ext_des|, |n_1|, |n_2|]; returns the first limit crossed (code * 64 + sensor
+    for a torque), or -1."""
+    out[0] = np.sqrt(h_int_obj[0] * h_int_obj[0] + h_int_obj[1] * h_int_obj[1] + h_int_obj[2] * h_int_obj[2])
+    d0, d1, d2 = h_ext_obj[0] - h_ext_des[0], h_ext_obj[1] - h_ext_des[1], h_ext_obj[2] - h_ext_des[2]
+    out[1] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    for i in range(2):
+        b = 6 * i + 3
+        out[2 + i] = np.sqrt(h_meas[b] * h_meas[b] + h_meas[b + 1] * h_meas[b + 1] + h_meas[b + 2] * h_meas[b + 2])
+    if not np.isfinite(out[0]) or out[0] > max_int:
+        return _FORCE_INTERNAL * 64
+    if out[1] > max_ext:
+        return _FORCE_EXTERNAL * 64
+    for i in range(2):
+        if out[2 + i] > max_torque:
+            return _FORCE_TORQUE * 64 + i
+    return -1
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel of this module. Not real-time: call at setup."""
+    global _warm
+    if _warm:
+        return
+    z6, z18, z12 = np.zeros(6), np.zeros(18), np.zeros(12)
+    _drives_kernel(np.zeros(6, np.int8), np.zeros(6, bool), np.zeros(6, np.uint32), np.zeros(6, np.uint32),
+                   np.zeros(6, np.int64), True, 6, _OP_ENABLED)
+    _following_kernel(z18, z18, np.ones(18))
+    _command_kernel(z18, z18.copy(), z18.copy(), z18.copy(), 3, -np.ones(18), np.ones(18), np.ones(18),
+                    np.ones(18), np.ones(18), 0.005, COMMAND_RTOL, 3, z18.copy(), z18.copy(), z18.copy())
+    _forces_kernel(z12, z6, z6, z6, 1.0, 1.0, 1.0, np.zeros(4))
+    _warm = True
+
+
 class MonitorState:
     """The monitors' explicit history, preallocated: sequence numbers, counters, the last three commands."""
 
@@ -110,6 +252,9 @@ class MonitorState:
         self.v_prev = np.zeros(18)
         self.a_prev = np.zeros(18)
         self.n_sent = 0  # how many of them are valid (0..3): a history starts when commanding starts
+        self._v, self._acc, self._jerk = np.zeros(18), np.zeros(18), np.zeros(18)  # command check scratch
+        self.forces = np.zeros(4)  # |f_int|, |f_ext - expected|, |n_1|, |n_2| of the last force check
+        warm_up()
 
     def reset_commands(self, q_now: np.ndarray) -> None:
         """Start the command history at rest at q_now. Real-time safe."""
@@ -183,43 +328,38 @@ def check_drives(ms: MonitorState, lim: Limits, feedback, cycle: int, expect_ena
     feedback: one `AxisFeedback` per robot. With expect_enabled False (enabling) only new EMCYs are taken in.
     """
     for j, fb in enumerate(feedback):
-        robot = lim.robot_names[j]
-        new_emcy = fb.emcy_count.astype(np.int64) - ms.emcy_seen[j]
-        ms.emcy_seen[j] = fb.emcy_count
-        if not expect_enabled:
-            continue
-        if fb.fault.any():
-            a = int(np.argmax(fb.fault))
-            return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} drive fault (EMCY "
-                        f"0x{int(fb.last_emcy[a]):04X}) at cycle {cycle}", float(fb.last_emcy[a]), 0.0, cycle, 1)
-        wrong = fb.state != _OP_ENABLED
-        if wrong.any():
-            a = int(np.argmax(wrong))
-            st = int(fb.state[a])
-            name = DriveState(st).name if st >= 0 else "UNKNOWN"
-            return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} drive left operation enabled (now "
-                        f"{name}, last EMCY 0x{int(fb.last_emcy[a]):04X}) at cycle {cycle}", float(st),
-                        float(_OP_ENABLED), cycle, 1)
-        if (new_emcy > 0).any():
-            a = int(np.argmax(new_emcy > 0))
-            return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} EMCY 0x{int(fb.last_emcy[a]):04X} "
-                        f"at cycle {cycle}", float(fb.last_emcy[a]), 0.0, cycle, 1)
-        age = fb.age_cycles
-        if int(age.max()) > lim.tpdo_timeout_cycles:
-            a = int(np.argmax(age))
-            return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} feedback stale for {int(age[a])} "
-                        f"cycles, limit {lim.tpdo_timeout_cycles} (cycle {cycle})", float(age[a]),
-                        float(lim.tpdo_timeout_cycles), cycle, 1)
+        r = _drives_kernel(fb.state, fb.fault, fb.age_cycles, fb.emcy_count, ms.emcy_seen[j], expect_enabled,
+                           lim.tpdo_timeout_cycles, _OP_ENABLED)
+        if r >= 0:
+            return _drive_trip(lim, fb, j, r >> 6, r & 63, cycle)
     return None
+
+
+def _drive_trip(lim: Limits, fb, j: int, code: int, a: int, cycle: int) -> Trip:
+    robot = lim.robot_names[j]
+    emcy = int(fb.last_emcy[a])
+    if code == _DRIVE_FAULT:
+        return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} drive fault (EMCY 0x{emcy:04X}) at cycle "
+                    f"{cycle}", float(emcy), 0.0, cycle, 1)
+    if code == _DRIVE_STATE:
+        st = int(fb.state[a])
+        name = DriveState(st).name if st >= 0 else "UNKNOWN"
+        return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} drive left operation enabled (now "
+                    f"{name}, last EMCY 0x{emcy:04X}) at cycle {cycle}", float(st), float(_OP_ENABLED), cycle, 1)
+    if code == _DRIVE_EMCY:
+        return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} EMCY 0x{emcy:04X} at cycle {cycle}",
+                    float(emcy), 0.0, cycle, 1)
+    age = int(fb.age_cycles[a])
+    return Trip(f"drive {robot}.j{a + 1}", f"{robot} joint {a + 1} feedback stale for {age} cycles, limit "
+                f"{lim.tpdo_timeout_cycles} (cycle {cycle})", float(age), float(lim.tpdo_timeout_cycles), cycle, 1)
 
 
 def check_following(lim: Limits, q_sent_rad: np.ndarray, q_fb_rad: np.ndarray, cycle: int) -> Trip | None:
     """Per axis: the last command sent against the feedback it produced. Real-time safe."""
-    err = np.abs(q_sent_rad - q_fb_rad)
-    over = err > lim.following_error_max_rad
-    if not over.any():
+    a = _following_kernel(q_sent_rad, q_fb_rad, lim.following_error_max_rad)
+    if a < 0:
         return None
-    a = int(np.argmax(over))
+    err = np.abs(q_sent_rad - q_fb_rad)
     robot = lim.robot_names[a // 6]
     return Trip(f"following {robot}.j{a % 6 + 1}", f"{robot} joint {a % 6 + 1} following error {err[a]:.4f} rad "
                 f"above limit {lim.following_error_max_rad[a]:.4f} rad at cycle {cycle}", float(err[a]),
@@ -227,36 +367,30 @@ def check_following(lim: Limits, q_sent_rad: np.ndarray, q_fb_rad: np.ndarray, c
 
 
 # ---------------------------------------------------------------------------- commands
-def check_command(ms: MonitorState, lim: Limits, q_cmd_rad: np.ndarray, cycle: int) -> Trip | None:
+def check_command(ms: MonitorState, lim: Limits, q_cmd_rad: np.ndarray, cycle: int, max_order: int = 3) -> Trip | None:
     """Position, velocity, acceleration and jerk of the command about to be sent; history updated if it passes.
 
-    A command that fails is not taken into the history (the daemon sends a substitute instead). Real-time safe.
+    max_order: the highest derivative checked (1: position and velocity only, for a stop that follows a
+    faulted drive's own deceleration). A command that fails is not taken into the history (the daemon sends
+    a substitute instead). Real-time safe.
     """
-    dt = lim.period_s
-    below, above = q_cmd_rad < lim.pos_min_rad, q_cmd_rad > lim.pos_max_rad
-    if below.any() or above.any():
-        a = int(np.argmax(below | above))
-        bound = lim.pos_min_rad[a] if below[a] else lim.pos_max_rad[a]
-        return _cmd_trip(lim, "position", a, float(q_cmd_rad[a]), float(bound), "rad", cycle)
-    if ms.n_sent >= 1:
-        v = (q_cmd_rad - ms.q_prev) / dt
-        t = _over(lim, "velocity", v, lim.vel_max_rad_s, "rad/s", cycle)
-        if t is not None:
-            return t
-        acc = (v - ms.v_prev) / dt
-        if ms.n_sent >= 2:
-            t = _over(lim, "acceleration", acc, lim.acc_max_rad_s2, "rad/s^2", cycle)
-            if t is not None:
-                return t
-        if ms.n_sent >= 3:
-            t = _over(lim, "jerk", (acc - ms.a_prev) / dt, lim.jerk_cmd_max_rad_s3, "rad/s^3", cycle)
-            if t is not None:
-                return t
-        ms.a_prev[:] = acc
-        ms.v_prev[:] = v
-    ms.q_prev[:] = q_cmd_rad
-    ms.n_sent = min(3, ms.n_sent + 1)
-    return None
+    r = _command_kernel(q_cmd_rad, ms.q_prev, ms.v_prev, ms.a_prev, ms.n_sent, lim.pos_min_rad, lim.pos_max_rad,
+                        lim.vel_max_rad_s, lim.acc_max_rad_s2, lim.jerk_cmd_max_rad_s3, lim.period_s, COMMAND_RTOL,
+                        max_order, ms._v, ms._acc, ms._jerk)
+    if r < 0:
+        ms.n_sent = min(3, ms.n_sent + 1)
+        return None
+    code, a = r >> 6, r & 63
+    if code == _CMD_POSITION:
+        q = float(q_cmd_rad[a])
+        bound = lim.pos_max_rad[a] if q > lim.pos_max_rad[a] else lim.pos_min_rad[a]
+        return _cmd_trip(lim, "position", a, q, float(bound), "rad", cycle)
+    what, x, x_max, unit = {
+        _CMD_VELOCITY: ("velocity", ms._v, lim.vel_max_rad_s, "rad/s"),
+        _CMD_ACCELERATION: ("acceleration", ms._acc, lim.acc_max_rad_s2, "rad/s^2"),
+        _CMD_JERK: ("jerk", ms._jerk, lim.jerk_cmd_max_rad_s3, "rad/s^3"),
+    }[code]
+    return _cmd_trip(lim, what, a, float(x[a]), float(x_max[a]), unit, cycle)
 
 
 def _over(lim: Limits, what: str, x: np.ndarray, x_max: np.ndarray, unit: str, cycle: int) -> Trip | None:
@@ -303,33 +437,38 @@ def check_forces(ms: MonitorState, lim: Limits, h_meas: np.ndarray, h_int_obj: n
     compares the same resultant with the model under a tighter tolerance that must persist for
     crosscheck_cycles: a drifting or dead sensor shows up there long before it reaches a force limit.
     """
-    f_int = float(np.sqrt(h_int_obj[0] ** 2 + h_int_obj[1] ** 2 + h_int_obj[2] ** 2))
-    if not np.isfinite(f_int) or f_int > lim.max_internal_force_n:
+    out = ms.forces
+    r = _forces_kernel(h_meas, h_int_obj, h_ext_obj, h_ext_des, lim.max_internal_force_n, lim.max_external_force_n,
+                       lim.max_torque_nm, out)
+    if r < 0:
+        f_ext = out[1]
+        if f_ext > lim.crosscheck_n:
+            ms.crosscheck_run += 1
+            if ms.crosscheck_run >= lim.crosscheck_cycles:
+                return _crosscheck_trip(lim, ms, float(f_ext), cycle)
+        else:
+            ms.crosscheck_run = 0
+        return None
+    f_int, f_ext = float(out[0]), float(out[1])
+    if r >> 6 == _FORCE_INTERNAL:
         return Trip("internal force", f"internal force {f_int:.1f} N above limit {lim.max_internal_force_n:.1f} N "
                     f"at cycle {cycle}", f_int, lim.max_internal_force_n, cycle)
-    d = h_ext_obj[:3] - h_ext_des[:3]
-    f_ext = float(np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
-    if f_ext > lim.max_external_force_n:
+    if r >> 6 == _FORCE_EXTERNAL:
         # Blind: a resultant the model cannot explain is as likely one failed sensor as a real external force,
         # and a loop chasing a failed sensor drives the workpiece; the stop holds the corrections instead.
         return Trip("external force", f"external force {f_ext:.1f} N above limit {lim.max_external_force_n:.1f} N "
                     f"at cycle {cycle}", f_ext, lim.max_external_force_n, cycle, blind=True)
-    for i in range(2):
-        n = h_meas[6 * i + 3:6 * i + 6]
-        tq = float(np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2))
-        if tq > lim.max_torque_nm:
-            return Trip(f"torque {lim.sensor_names[i]}", f"wrist torque at {lim.sensor_names[i]} {tq:.2f} N m above "
-                        f"limit {lim.max_torque_nm:.2f} N m at cycle {cycle}", tq, lim.max_torque_nm, cycle)
-    if f_ext > lim.crosscheck_n:
-        ms.crosscheck_run += 1
-        if ms.crosscheck_run >= lim.crosscheck_cycles:
-            return Trip("sensor cross-check", f"sensors' resultant differs from the object model by {f_ext:.1f} N "
-                        f"for {ms.crosscheck_run} cycles, tolerance {lim.crosscheck_n:.1f} N for "
-                        f"{lim.crosscheck_cycles} cycles (drift or a failed sensor) at cycle {cycle}",
-                        f_ext, lim.crosscheck_n, cycle, blind=True)
-    else:
-        ms.crosscheck_run = 0
-    return None
+    i = r & 63
+    tq = float(out[2 + i])
+    return Trip(f"torque {lim.sensor_names[i]}", f"wrist torque at {lim.sensor_names[i]} {tq:.2f} N m above "
+                f"limit {lim.max_torque_nm:.2f} N m at cycle {cycle}", tq, lim.max_torque_nm, cycle)
+
+
+def _crosscheck_trip(lim: Limits, ms: MonitorState, f_ext: float, cycle: int) -> Trip:
+    return Trip("sensor cross-check", f"sensors' resultant differs from the object model by {f_ext:.1f} N "
+                f"for {ms.crosscheck_run} cycles, tolerance {lim.crosscheck_n:.1f} N for "
+                f"{lim.crosscheck_cycles} cycles (drift or a failed sensor) at cycle {cycle}",
+                f_ext, lim.crosscheck_n, cycle, blind=True)
 
 
 def check_torch(lim: Limits, torch_error_m: float, cycle: int) -> Trip | None:
