@@ -1,4 +1,5 @@
-"""`weldctl bench plant`: CPU cost of one 5 ms `CellPlant.step` with the seam contact closed (~15 N)."""
+"""`weldctl bench plant`: CPU cost of one `CellPlant.step` (5 ms cycle, or `--period-s 0.001`: the sim-cell tick),
+seam contact closed (~15 N)."""
 
 from __future__ import annotations
 
@@ -71,8 +72,13 @@ def _squeezed_plant(plant_mod, cell, models, T_obj, force_n: float, settle_steps
 
 
 def bench_plant(steps: int = 2000, force_n: float = 15.0, plant_file: str | None = None,
-                settle_steps: int = 200, against_file: str | None = None) -> dict:
-    """Time `steps` 5 ms steps (after `settle_steps`) with robot 2 squeezing the pipes to about force_n.
+                settle_steps: int = 200, against_file: str | None = None, period_s: float | None = None,
+                pause_s: float = 0.0) -> dict:
+    """Time `steps` steps of period_s (default the controller's 5 ms; 0.001: the sim-cell tick), after
+    `settle_steps` 5 ms steps, with robot 2 squeezing the pipes to about force_n.
+
+    pause_s > 0 sleeps that long before every step, as the sim-cell loop waits for its next tick: a CPU that
+    idled (caches and clocks cold, on a shared machine) makes the same step several times slower.
 
     With against_file, a second plant (from that file, e.g. the previous sim/plant.py) is stepped in the same
     loop, the two alternating which goes first, so both see the same machine load; its figures are under
@@ -85,7 +91,7 @@ def bench_plant(steps: int = 2000, force_n: float = 15.0, plant_file: str | None
     T_obj = np.eye(4)
     T_obj[:3, :3] = rpy_matrix((0.0, 0.0, cell.seam.weld_yaw_rad)) @ seam.frame(0.0).T
     T_obj[:3, 3] = cell.layout.object_xyz_m
-    period = cell.scheduler.period_s
+    period = cell.scheduler.period_s if period_s is None else float(period_s)
     files = [plant_file] if against_file is None else [plant_file, against_file]
     rigs = [_squeezed_plant(_load_plant_module(f), cell, models, T_obj, force_n, settle_steps) for f in files]
     us = np.empty((len(rigs), steps))
@@ -93,6 +99,8 @@ def bench_plant(steps: int = 2000, force_n: float = 15.0, plant_file: str | None
     for k in range(steps):
         for j in (range(len(rigs)) if k % 2 == 0 else reversed(range(len(rigs)))):
             plant, q_cmd = rigs[j]
+            if pause_s > 0.0:
+                time.sleep(pause_s)
             t0 = time.perf_counter_ns()
             plant.step(plant.t_s, q_cmd, period)
             us[j, k] = (time.perf_counter_ns() - t0) / 1000.0
@@ -103,6 +111,7 @@ def bench_plant(steps: int = 2000, force_n: float = 15.0, plant_file: str | None
             "plant": name or "weldctl.sim.plant",
             "steps": steps,
             "period_s": period,
+            "pause_s": pause_s,
             "plant_step_s": plant.step_s,
             "contact_force_n": plant.internal_force_n(),
             "contact_ok": plant.contact_ok,
@@ -131,12 +140,17 @@ def register(subparsers) -> None:
                         help="time the CellPlant of this file instead (e.g. an older sim/plant.py)")
     parser.add_argument("--against", default=None, metavar="PLANT_FILE",
                         help="also time the CellPlant of this file, alternating step by step in the same loop")
+    parser.add_argument("--period-s", type=float, default=None,
+                        help="step length (default: the controller period; 0.001 for the sim-cell tick)")
+    parser.add_argument("--pause-s", type=float, default=0.0,
+                        help="sleep this long before every step (0.0007: the sim-cell loop's idle between ticks)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
-    result = bench_plant(args.steps, args.force_n, args.plant_file, against_file=args.against)
+    result = bench_plant(args.steps, args.force_n, args.plant_file, against_file=args.against,
+                         period_s=args.period_s, pause_s=args.pause_s)
     if args.json:
         print(json.dumps(result))
         return 0
