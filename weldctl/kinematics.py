@@ -479,6 +479,14 @@ class RobotModel:
         """Flange in base frame (4x4) by pinocchio; real-time safe (no I/O), allocates the result."""
         return self._fk_pin(np.asarray(q, dtype=float))
 
+    def poe_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(w (nq,3), r (nq,3), T0 (4,4)): every joint's axis direction and a point on it at q = 0 and the flange
+        at q = 0, all in the base frame, as verified against pinocchio at load (copies); None if the chain has
+        no closed form. For compiled FK (weldctl.control.kernels.fk_poe)."""
+        if self._poe is None:
+            return None
+        return self._poe.w.copy(), self._poe.r.copy(), self._poe.T0.copy()
+
     def fk_tcp(self, q) -> np.ndarray:
         """TCP in base frame (4x4); real-time safe."""
         return self.fk_flange(q) @ self.T_tcp_flange

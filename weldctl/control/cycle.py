@@ -3,6 +3,10 @@
 The cycle is a function of its inputs (two F/T readings, 18 joint feedbacks, the phase) and of an explicit
 state object; it reads no clock, does no I/O and allocates nothing that can be preallocated. The planned weld
 (a `Plan` sampled at the controller period) is turned once into the arrays the cycle indexes.
+
+The numbers are computed by compiled kernels (weldctl.control.kernels, numba) on flat preallocated arrays,
+compiled (or loaded from numba's cache) when the Controller is built; this module keeps the Python API
+(Controller, CycleState, CycleInputs, the phases) and the rare paths (analytic IK fallback, stop bookkeeping).
 """
 
 from __future__ import annotations
@@ -10,25 +14,32 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from weldctl.config import Cell
-from weldctl.control.gravity import GravityModel, compensate
-from weldctl.control.impedance import CoordinationGains, CoordinationState, ImpedanceGains, coordination_step
-from weldctl.control.wrench import newton_euler, sensor_to_object, split_into
+from weldctl.control import kernels as K
+from weldctl.control.gravity import GravityModel
+from weldctl.control.impedance import (
+    CoordinationGains,
+    CoordinationOutput,
+    CoordinationState,
+    ImpedanceGains,
+    ImpedanceState,
+)
+from weldctl.control.wrench import grasp_matrix, newton_euler, v_sharp, w_dagger
+from weldctl.errors import ConfigError
 from weldctl.planning.chain import CellKinematics, inv_T
 from weldctl.workpiece import workpiece_body
 
-# Phases of the cycle; the daemon's state machine maps its states onto these.
-HOLD, ENGAGING, WELDING, RELEASING, STOPPING, DONE = range(6)
+# Phases of the cycle; the daemon's state machine maps its states onto these (the kernels use the same).
+HOLD, ENGAGING, WELDING, RELEASING, STOPPING, DONE = K.HOLD, K.ENGAGING, K.WELDING, K.RELEASING, K.STOPPING, K.DONE
 PHASE_NAMES = ("hold", "engaging", "welding", "releasing", "stopping", "done")
 # The contact counts as lost (the adaptive integral freezes) when the pipes press with less than this
 # fraction of a desired compression above CONTACT_MIN_N.
-CONTACT_FRACTION = 0.1
-CONTACT_MIN_N = 2.0
+CONTACT_FRACTION = K.CONTACT_FRACTION
+CONTACT_MIN_N = K.CONTACT_MIN_N
 # Differential IK about the plan: at most this many quasi-Newton steps, converged below this (m and rad).
-IK_ITERATIONS = 4
-IK_TOLERANCE = 1e-6
+IK_ITERATIONS = K.IK_ITERATIONS
+IK_TOLERANCE = K.IK_TOLERANCE
 
 
 def loop_gains(cell: Cell) -> CoordinationGains:
@@ -68,54 +79,97 @@ class CycleInputs:
     q_fb_rad: np.ndarray    # (18,)
 
 
+def _int_field(index: int, doc: str, cast=int):
+    """A CycleState attribute kept in the int64 state array the kernels read and write."""
+    return property(lambda self: cast(self._i[index]),
+                    lambda self, value: self._i.__setitem__(index, int(value)), doc=doc)
+
+
+def _float_field(index: int, doc: str):
+    """A CycleState attribute kept in the float64 state array."""
+    return property(lambda self: float(self._s[index]),
+                    lambda self, value: self._s.__setitem__(index, float(value)), doc=doc)
+
+
 class CycleState:
-    """All mutable state of the controller, preallocated; `reset()` returns it to the weld start."""
+    """All mutable state of the controller, preallocated; `Controller.new_state()` gives one at the weld start.
+
+    Everything the kernels touch lives in two flat arrays (`_s` float64, `_i` int64, layout in
+    weldctl.control.kernels): the array attributes below are views of `_s` (write into them, never rebind
+    them), the scalar ones properties over `_s` / `_i`.
+    """
+
+    phase = _int_field(K.I_PHASE, "HOLD..DONE")
+    prev_phase = _int_field(K.I_PREV_PHASE, "the phase of the last update")
+    k = _int_field(K.I_K, "plan sample")
+    k_solved = _int_field(K.I_K_SOLVED, "the plan sample q_target was solved for")
+    ik_failures = _int_field(K.I_IK_FAILURES, "analytic IK failures (the last target held)")
+    limited_axes = _int_field(K.I_LIMITED, "axes the interpolator did not pass through this cycle")
+    contact_ok = _int_field(K.I_CONTACT_OK, "the pipes press together (else the integral freezes)", bool)
+    blind = _int_field(K.I_BLIND, "force loops frozen: the readings are not trusted", bool)
+    ramp = _float_field(K.S_RAMP, "0..1 fraction of the desired internal wrench")
+    stop_t_s = _float_field(K.S_STOP_T, "time into the coordinated stop (s)")
+    stop_T_s = _float_field(K.S_STOP_TT, "length of the coordinated stop (s)")
 
     def __init__(self, q_start: np.ndarray):
-        self.coord = CoordinationState()
-        self.phase = HOLD
-        self.prev_phase = HOLD
-        self.h_int_start = np.zeros(6)
-        self.k = 0                      # plan sample
-        self.k_solved = 0               # the plan sample q_target was solved for
-        self.ramp = 0.0                 # 0..1 fraction of the desired internal wrench
-        self.q_cmd = np.array(q_start, dtype=float)
-        self.v_cmd = np.zeros(18)
-        self.q_target = self.q_cmd.copy()
-        self.h_meas = np.zeros(12)      # robot-on-object at the grasps, frame m
-        self.h_int_des = np.zeros(6)
-        self.h_ext_des = np.zeros(6)
-        self.ik_failures = 0
-        self.limited_axes = 0
+        self._s = S = np.zeros(K.S_SIZE)
+        self._i = np.zeros(K.I_SIZE, dtype=np.int64)
+
+        def view(at: int, n: int, shape=None) -> np.ndarray:
+            v = S[at:at + n]
+            return v if shape is None else v.reshape(shape)
+
+        loops = [ImpedanceState(**{name: view(K.S_LOOP + 24 * l_ + off, 6) for name, off in
+                                   (("Phi", K.LOOP_PHI), ("v", K.LOOP_V), ("e", K.LOOP_E),
+                                    ("eps_prev", K.LOOP_EPS))}) for l_ in range(2)]
+        out = CoordinationOutput(corr_obj=loops[0].e, corr_r1=view(K.S_CORR_R1, 6), corr_r2=view(K.S_CORR_R2, 6),
+                                 h_ext_obj=view(K.S_H_EXT_OBJ, 6), h_E=view(K.S_H_E, 12), h_I=view(K.S_H_I, 12),
+                                 h_int_obj=view(K.S_H_INT_OBJ, 6), eps_E=view(K.S_EPS_E, 6),
+                                 eps_I=view(K.S_EPS_I, 6))
+        self.coord = CoordinationState(outer=loops[0], inner=loops[1], out=out)
+        self.h_int_start = view(K.S_H_INT_START, 6)
+        self.q_cmd = view(K.S_Q_CMD, 18)
+        self.q_cmd[:] = q_start
+        self.v_cmd = view(K.S_V_CMD, 18)
+        self.a_cmd = view(K.S_A_CMD, 18)     # commanded acceleration (the interpolator's jerk state)
+        self.q_target = view(K.S_Q_TARGET, 18)
+        self.q_target[:] = q_start
+        view(K.S_QT_PREV, 18)[:] = q_start   # target and plan "were" at the start, at rest
+        view(K.S_PL_PREV, 18)[:] = q_start
+        view(K.S_Q_LAST, 18)[:] = q_start
+        self.h_meas = view(K.S_H_MEAS, 12)   # robot-on-object at the grasps, frame m
+        self.h_int_des = view(K.S_H_INT_DES, 6)
+        self.h_ext_des = view(K.S_H_EXT_DES, 6)
         self.contact_ok = True
-        self._F = np.zeros(3)
-        self._dx = np.zeros(6)
-        self._defl = np.zeros(3)
-        self._T = np.zeros(3)
-        self.T_obj_cmd = np.eye(4)
-        self.T_obj_held = np.eye(4)
-        self.T_tcp_cmd = np.zeros((3, 4, 4))
+        self.T_obj_cmd = view(K.S_T_OBJ_CMD, 16, (4, 4))
+        self.T_obj_cmd[:] = np.eye(4)
+        self.T_obj_held = view(K.S_T_OBJ_HELD, 16, (4, 4))
+        self.T_obj_held[:] = np.eye(4)
+        self.T_tcp_cmd = view(K.S_T_TCP_CMD, 48, (3, 4, 4))
         # The coordinated stop (phase STOPPING): a fractional seam index decelerating on a closed-form S-curve.
         self.k_frac = 0.0
         self.stop_k0 = 0.0
         self.stop_v0 = 0.0              # plan samples per cycle when the stop began
-        self.stop_t_s = 0.0
         self.stop_T_s = 1.0
         self.stop_done = False
-        self.blind = False              # force loops frozen: the readings are not trusted
-        self.h_int_stop0 = np.zeros(6)
-        self.h_int_safe = np.zeros(6)
-        self.T_obj_plan = np.eye(4)     # the plan interpolated at k_frac
-        self.T_torch_plan = np.eye(4)
-        self.q_plan_now = self.q_cmd.copy()
-        self.q_plan_prev = self.q_cmd.copy()
+        self.h_int_stop0 = view(K.S_H_INT_STOP0, 6)
+        self.h_int_safe = view(K.S_H_INT_SAFE, 6)
+        self.T_obj_plan = view(K.S_T_OBJ_PLAN, 16, (4, 4))     # the plan interpolated at k_frac
+        self.T_obj_plan[:] = np.eye(4)
+        self.T_torch_plan = view(K.S_T_TORCH_PLAN, 16, (4, 4))
+        self.T_torch_plan[:] = np.eye(4)
+        self.q_plan_now = view(K.S_Q_PLAN_NOW, 18)
+        self.q_plan_now[:] = q_start
+        self.q_plan_prev = view(K.S_Q_PLAN_PREV, 18)
+        self.q_plan_prev[:] = q_start
+        self.T_goal_base = view(K.S_T_GOAL, 48, (3, 4, 4))   # the last solve's TCP goals in each base
 
 
 class Controller:
     """The immutable model of one weld (cell, kinematics, plan arrays, gains) and its cycle step."""
 
     def __init__(self, cell: Cell, kin: CellKinematics, plan, gravity: tuple[GravityModel, GravityModel],
-                 mode: str | None = None):
+                 mode: str | None = None, jerk_factor: float | None = None):
         self.cell, self.kin = cell, kin
         self.mode = mode or cell.control.mode
         self.period_s = cell.scheduler.period_s
@@ -161,96 +215,176 @@ class Controller:
         self.ramp_step_engage = self.period_s / cell.control.engage_ramp_s
         self.ramp_step_release = self.period_s / cell.control.release_ramp_s
         self._T_obj_tcp1 = inv_T(self.T_tcp_obj[0])
+        self.jerk_max = lim("jerk_max_rad_s3")
+        # The interpolator's jerk limit: jerk_factor x the robots' jerk_max, by default the command monitor's
+        # (safety.command_jerk_factor). At 1 (the robots' own limit) the weld's targets are not jerk-feasible:
+        # sensor noise through the corrections has a finite-difference jerk above jerk_max on most cycles (up to
+        # ~10x on the welder), and a correction reaching its clamp stops with an acceleration step; the
+        # jerk-limited guard then lags the force loop, which rings up (the torch monitor trips on a drifting
+        # sensor before the cross-check does). See kernels.interpolate_axis.
+        self.jerk_factor = float(cell.safety.command_jerk_factor if jerk_factor is None else jerk_factor)
+        self.jerk_cmd_max = self.jerk_max * self.jerk_factor
+        self._pack()
+        # Compile (or load from numba's cache) every kernel now, never lazily inside the cycle.
+        K.warm_up(self._C, self._P, CycleState(self.q_plan[0])._s, np.zeros(K.I_SIZE, dtype=np.int64),
+                  self._mode_code, self.n_samples)
+
+    # ------------------------------------------------------------------ packed arrays for the kernels
+    def _pack(self) -> None:
+        """The constants C and the plan table P the kernels read (layout in weldctl.control.kernels)."""
+        kin = self.kin
+        C = np.zeros(K.C_SIZE)
+        for i, model in enumerate(kin.models):
+            poe = model.poe_constants()
+            if poe is None or model.nq != 6:
+                raise ConfigError(f"{model.urdf_path}: the controller needs a 6-joint revolute chain "
+                                  f"({model.analytic_reason})")
+            w, r, T0 = poe
+            C[K.C_POE_W + 18 * i:K.C_POE_W + 18 * i + 18] = w.reshape(-1)
+            C[K.C_POE_R + 18 * i:K.C_POE_R + 18 * i + 18] = r.reshape(-1)
+            C[K.C_POE_T0 + 16 * i:K.C_POE_T0 + 16 * i + 16] = T0.reshape(-1)
+        C[K.C_T_BASE_W:K.C_T_BASE_W + 48] = kin.T_base_world.reshape(-1)
+        C[K.C_T_W_BASE:K.C_T_W_BASE + 48] = kin.T_world_base.reshape(-1)
+        C[K.C_T_TCP_FL:K.C_T_TCP_FL + 48] = kin.T_tcp_flange.reshape(-1)
+        C[K.C_R_S_M:K.C_R_S_M + 18] = self.R_s_m.reshape(-1)
+        C[K.C_P_S_M:K.C_P_S_M + 6] = self.p_s_m.reshape(-1)
+        C[K.C_P_GRASP:K.C_P_GRASP + 6] = self.p_grasp_m[:2].reshape(-1)
+        # In frame m a rigid grasp has constant r_i: the grasp matrices are constants of the weld.
+        C[K.C_W:K.C_W + 72] = grasp_matrix(self.r1, self.r2).reshape(-1)
+        C[K.C_WD:K.C_WD + 72] = w_dagger(self.r1, self.r2).reshape(-1)
+        C[K.C_VS:K.C_VS + 72] = v_sharp(self.r1, self.r2).reshape(-1)
+        C[K.C_T_TCP_OBJ:K.C_T_TCP_OBJ + 32] = self.T_tcp_obj[:2].reshape(-1)
+        C[K.C_COMPLIANCE:K.C_COMPLIANCE + 3] = self.grasp_compliance_obj
+        C[K.C_H_INT_GOAL:K.C_H_INT_GOAL + 6] = self.h_int_goal
+        C[K.C_VEL:K.C_VEL + 18] = self.vel_max
+        C[K.C_ACC:K.C_ACC + 18] = self.acc_max
+        C[K.C_JERK:K.C_JERK + 18] = self.jerk_cmd_max
+        C[K.C_JERK_PASS:K.C_JERK_PASS + 18] = self.jerk_cmd_max
+        C[K.C_DT] = self.period_s
+        C[K.C_RAMP_ENGAGE] = self.ramp_step_engage
+        C[K.C_RAMP_RELEASE] = self.ramp_step_release
+        C[K.C_T_OBJ_TCP1:K.C_T_OBJ_TCP1 + 16] = self._T_obj_tcp1.reshape(-1)
+        self._C = C
+        self._pack_gains()
+        self._pack_gravity()
+        n = self.n_samples
+        P = np.empty((n, K.P_COLS))
+        P[:, K.P_Q:K.P_Q + 18] = self.q_plan
+        P[:, K.P_T_OBJ:K.P_T_OBJ + 16] = self.T_obj_world.reshape(n, 16)
+        P[:, K.P_T_TORCH:K.P_T_TORCH + 16] = self.T_torch_obj.reshape(n, 16)
+        P[:, K.P_HMD:K.P_HMD + 6] = self.h_m_d
+        P[:, K.P_JINV:K.P_JINV + 108] = self.J_inv.transpose(1, 0, 2, 3).reshape(n, 108)
+        self._P = P
+
+    def set_jerk_factor(self, factor: float) -> None:
+        """The interpolator's jerk limit as a multiple of the robots' jerk_max (1: their own). Not RT-safe."""
+        if not factor >= 1.0:
+            raise ConfigError(f"jerk factor = {factor} must be >= 1")
+        self.jerk_factor = float(factor)
+        self.jerk_cmd_max = self.jerk_max * self.jerk_factor
+        self._C[K.C_JERK:K.C_JERK + 18] = self.jerk_cmd_max
+        self._C[K.C_JERK_PASS:K.C_JERK_PASS + 18] = self.jerk_cmd_max
+
+    def _pack_gains(self) -> None:
+        C = getattr(self, "_C", None)
+        if C is None:
+            return
+        for l_, g in enumerate((self._gains.outer, self._gains.inner)):
+            at = K.C_GAIN + 42 * l_
+            for off, arr in ((K.GAIN_A, g.a), (K.GAIN_ZOH, g.zoh_gain), (K.GAIN_SOB, g.sigma_over_B),
+                             (K.GAIN_PHIMAX, g.phi_max), (K.GAIN_RIGID, g.rigid), (K.GAIN_B, g.B),
+                             (K.GAIN_MAXC, g.max_correction)):
+                C[at + off:at + off + 6] = arr
+        C[K.C_LAMBDA] = self._gains.outer.lambda_s
+
+    def _pack_gravity(self) -> None:
+        C = getattr(self, "_C", None)
+        if C is None:
+            return
+        for i, g in enumerate(self._gravity):
+            at = K.C_GRAV + 12 * i
+            C[at:at + 3] = g.F0
+            C[at + 3:at + 6] = g.T0
+            C[at + 6:at + 9] = g.G_w
+            C[at + 9:at + 12] = g.com_s
+
+    @property
+    def gains(self) -> CoordinationGains:
+        return self._gains
+
+    @gains.setter
+    def gains(self, value: CoordinationGains) -> None:
+        """New loop gains (the daemon's `set`): packed for the kernels at once. Not real-time safe."""
+        self._gains = value
+        self._pack_gains()
+
+    @property
+    def gravity(self) -> tuple[GravityModel, GravityModel]:
+        return self._gravity
+
+    @gravity.setter
+    def gravity(self, value) -> None:
+        self._gravity = tuple(value)
+        self._pack_gravity()
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        if value not in K.MODE_CODES:
+            raise ConfigError(f"control mode = {value!r} must be one of {', '.join(K.MODE_CODES)}")
+        self._mode = value
+        self._mode_code = K.MODE_CODES[value]
+
+    def set_gravity(self, gravity: tuple[GravityModel, GravityModel]) -> None:
+        """New wrist-sensor models (a calibration loaded while no force loop runs)."""
+        self.gravity = tuple(gravity)
 
     def new_state(self) -> CycleState:
-        return CycleState(self.q_plan[0])
+        s = CycleState(self.q_plan[0])
+        s.coord.grasp.update(self.r1, self.r2)  # the grasp matrices, for split_into by the safety checks
+        return s
 
     # ------------------------------------------------------------------ the cycle
     def step(self, s: CycleState, inp: CycleInputs) -> np.ndarray:
-        """One cycle: returns s.q_cmd (18,), the joint command for this cycle. Real-time safe."""
-        self.estimate(s, inp)
-        self.update(s)
-        self.solve(s)
-        self.interpolate(s)
+        """One cycle: returns s.q_cmd (18,), the joint command for this cycle. Real-time safe.
+
+        Outside the stop it is one kernel call (two when a robot needs the analytic IK)."""
+        if s._i[K.I_PHASE] == STOPPING:
+            self.estimate(s, inp)
+            self.update(s)
+            self.solve(s)
+            self.interpolate(s)
+            return s.q_cmd
+        if K.cycle_kernel(self._C, self._P, s._s, s._i, inp.ft, inp.q_fb_rad, self._mode_code, self.n_samples):
+            self._ik_fallback(s)
+            K.interpolate_kernel(self._C, self._P, s._s, s._i)
         return s.q_cmd
 
     def estimate(self, s: CycleState, inp: CycleInputs) -> None:
-        """Gravity-compensated wrenches, moved to the grasp points in frame m, robot-on-object."""
-        for i in range(2):
-            q_i = inp.q_fb_rad[6 * i:6 * i + 6]
-            R_s_w = self.kin.T_base_world[i, :3, :3] @ self.kin.models[i].fk_flange(q_i)[:3, :3]
-            ft = inp.ft[i]
-            compensate(self.gravity[i], R_s_w, ft[:3], ft[3:], s._F, s._T)
-            w = np.concatenate([s._F, s._T])
-            sensor_to_object(w, self.R_s_m[i], self.p_s_m[i], self.p_grasp_m[i], out=s.h_meas[6 * i:6 * i + 6])
+        """Gravity-compensated wrenches, moved to the grasp points in frame m, robot-on-object (s.h_meas).
+
+        Per sensor: compensate (gravity.py) with the flange orientation from the feedback, then
+        sensor_to_object (wrench.py), fused in kernels.estimate_kernel."""
+        K.estimate_kernel(self._C, s._s, inp.ft, inp.q_fb_rad)
 
     def update(self, s: CycleState) -> None:
-        """Advance the phase, then the outer and inner impedance loops, then the corrected targets."""
-        if s.phase != s.prev_phase:
-            # Bumpless transfer: the desired internal wrench ramps from what the pipes carry now (the
-            # calibration error preloads them) to the goal, so no loop starts with a step in its error.
-            if s.phase == ENGAGING:
-                out = s.coord.out
-                s.coord.grasp.update(self.r1, self.r2)
-                split_into(s.coord.grasp, s.h_meas, out.h_ext_obj, out.h_E, out.h_I, out.h_int_obj)
-                s.h_int_start[:] = out.h_int_obj
-            elif s.phase == STOPPING:
-                s.h_int_stop0[:] = s.h_int_des
-            else:
-                s.h_int_start[:] = 0.0
-            s.prev_phase = s.phase
-        if s.phase == ENGAGING:
-            s.ramp = min(1.0, s.ramp + self.ramp_step_engage)
-        elif s.phase == WELDING:
-            if s.k < self.n_samples - 1:
-                s.k += 1
-        elif s.phase == RELEASING:
-            s.ramp = max(0.0, s.ramp - self.ramp_step_release)
-        elif s.phase == STOPPING:
+        """Advance the phase, then the outer and inner impedance loops, then the corrected targets.
+
+        Entering ENGAGING, the desired internal wrench ramps from what the pipes carry now (bumpless transfer:
+        the calibration error preloads them) to the goal, so no loop starts with a step in its error. Force
+        loops run only while the pipes are pressed together (ENGAGING..STOPPING): holding at the weld start
+        they would chase a zero force with the contact open and wind up; a blind stop freezes them. The torch
+        follows the workpiece where robot 1 holds it (robot 1's half of the inner correction, minus its grasp
+        deflection): following the object alone would leave it off by half of robot 2's calibration error.
+        The arithmetic is coordination_step (impedance.py) and the former numpy cycle, in kernels.update_kernel.
+        """
+        if s._i[K.I_PHASE] == STOPPING:
+            # The stop advances first; the kernel's phase bookkeeping reads nothing the advance writes.
             self._advance_stop(s)
-        k = s.k
-        if s.phase == STOPPING:
-            u = _smoothstep(min(1.0, s.stop_t_s / s.stop_T_s))
-            np.subtract(s.h_int_safe, s.h_int_stop0, out=s.h_int_des)
-            s.h_int_des *= u
-            s.h_int_des += s.h_int_stop0
-        elif s.phase == ENGAGING:
-            np.subtract(self.h_int_goal, s.h_int_start, out=s.h_int_des)
-            s.h_int_des *= s.ramp
-            s.h_int_des += s.h_int_start
-        else:
-            np.multiply(self.h_int_goal, s.ramp, out=s.h_int_des)
-        s.h_ext_des[:] = self.h_m_d[k]
-        h_int_meas = 0.5 * (s.h_meas[2] - s.h_meas[8])
-        want = s.h_int_des[2]
-        s.contact_ok = not (want > CONTACT_MIN_N and h_int_meas < max(CONTACT_MIN_N, CONTACT_FRACTION * want))
-        # Force loops run only while the pipes are pressed together: holding at the weld start they would
-        # chase a zero force with the contact open and wind up.
-        mode = self.mode if s.phase in (ENGAGING, WELDING, RELEASING, STOPPING) else "none"
-        if s.phase == STOPPING and s.blind:
-            out = s.coord.out  # corrections frozen where they were: no loop chases an untrusted force
-        else:
-            out = coordination_step(self.gains, s.coord, s.h_meas, self.r1, self.r2, s.h_ext_des, s.h_int_des,
-                                    mode, s.contact_ok)
-        T = s.T_obj_cmd
-        T[:] = self.T_obj_world[k] if s.phase != STOPPING else s.T_obj_plan
-        R = T[:3, :3]
-        T[:3, 3] += R @ out.corr_obj[:3]
-        # Rotational corrections stay zero on the paper's rigid rotation axes; apply them to first order.
-        if out.corr_obj[3:].any():
-            T[:3, :3] = R @ _small_rotation(out.corr_obj[3:])
-        for i, corr in ((0, out.corr_r1), (1, out.corr_r2)):
-            G = s.T_tcp_cmd[i]
-            np.matmul(T, self.T_tcp_obj[i], out=G)
-            G[:3, 3] += T[:3, :3] @ corr[:3]
-        # The torch follows the workpiece where robot 1 holds it: robot 1's base is the world and its grasp
-        # carries the lower pipe, so the object sits at T shifted by robot 1's half of the inner correction.
-        # Following T alone would leave the torch off by half of robot 2's calibration error.
-        s.T_obj_held[:] = T
-        np.multiply(s.h_meas[0:3], self.grasp_compliance_obj, out=s._defl)
-        np.subtract(out.corr_r1[:3], s._defl, out=s._defl)
-        s.T_obj_held[:3, 3] += T[:3, :3] @ s._defl
-        np.matmul(s.T_obj_held, self.T_torch_obj[k] if s.phase != STOPPING else s.T_torch_plan, out=s.T_tcp_cmd[2])
+        K.update_kernel(self._C, self._P, s._s, s._i, self._mode_code, self.n_samples)
 
     def solve(self, s: CycleState) -> None:
         """IK of all three robots about the planned joints: quasi-Newton steps with the plan's Jacobian.
@@ -258,51 +392,31 @@ class Controller:
         The corrections are millimetres, so two steps of J(q_plan)^-1 reach 1e-7 m; where they do not, the
         analytic solver (branch nearest the last target) takes over, and a failure holds the last target.
         """
+        if K.solve_kernel(self._C, self._P, s._s, s._i):
+            self._ik_fallback(s)
+
+    def _ik_fallback(self, s: CycleState) -> None:
+        """The analytic IK for the robots the differential IK left above tolerance (the rare path, Python)."""
+        mask = int(s._i[K.I_FALLBACK])
         k = s.k
         for i in range(3):
-            model = self.kin.models[i]
-            sl = slice(6 * i, 6 * i + 6)
-            T_goal = self.kin.T_world_base[i] @ s.T_tcp_cmd[i]
-            q = s.q_target[sl]
-            # Warm start: last cycle's joint offset from the plan, which the corrections change slowly.
-            if s.phase != STOPPING:
-                q += self.q_plan[k, sl] - self.q_plan[s.k_solved, sl]
-            else:
-                q += s.q_plan_now[sl] - s.q_plan_prev[sl]
-            J_inv = self.J_inv[i, k]
-            T_now = model.fk_flange(q) @ self.kin.T_tcp_flange[i]
-            for _ in range(IK_ITERATIONS):
-                _twist_error(T_goal, T_now, s._dx)
-                if abs(s._dx).max() < IK_TOLERANCE:
-                    break
-                q += J_inv @ s._dx
-                T_now = model.fk_flange(q) @ self.kin.T_tcp_flange[i]
-            else:
-                _twist_error(T_goal, T_now, s._dx)
-                if abs(s._dx).max() >= IK_TOLERANCE:
-                    res = model.ik(T_goal @ self.kin.T_flange_tcp[i], self.q_plan[k, sl])
-                    if res.ok:
-                        q[:] = res.q
-                    else:
-                        s.ik_failures += 1
-        s.k_solved = k
-        if s.phase == STOPPING:
-            s.q_plan_prev[:] = s.q_plan_now
+            if mask & (1 << i):
+                sl = slice(6 * i, 6 * i + 6)
+                res = self.kin.models[i].ik(s.T_goal_base[i] @ self.kin.T_flange_tcp[i], self.q_plan[k, sl])
+                if res.ok:
+                    s.q_target[sl] = res.q
+                else:
+                    s.ik_failures += 1
+        s._i[K.I_FALLBACK] = 0
 
     def interpolate(self, s: CycleState) -> None:
-        """One 18-axis step toward the target within every axis's velocity and acceleration limit.
-
-        The plan already respects the limits and the impedance corrections are smooth and clamped, so this
-        normally passes the target through unchanged; it is the guard that keeps a command continuous.
+        """One 18-axis synchronised step toward the target within every axis's velocity, acceleration and jerk
+        limit (jerk: jerk_factor x jerk_max, see __init__). kernels.interpolate_axis: a target within the
+        limits passes through unchanged (the normal weld: s.limited_axes stays 0); otherwise a braking-aware,
+        jerk-limited guard that never passes a held target. s.v_cmd and s.a_cmd are the command's finite
+        differences, as the command monitor forms them. Real-time safe.
         """
-        dt = self.period_s
-        v = (s.q_target - s.q_cmd) / dt
-        dv_max = self.acc_max * dt
-        v_lim = np.clip(v, s.v_cmd - dv_max, s.v_cmd + dv_max)
-        np.clip(v_lim, -self.vel_max, self.vel_max, out=v_lim)
-        s.limited_axes = int(np.count_nonzero(np.abs(v_lim - v) > 1e-12))
-        s.v_cmd[:] = v_lim
-        s.q_cmd += v_lim * dt
+        K.interpolate_kernel(self._C, self._P, s._s, s._i)
 
     # ------------------------------------------------------------------ the coordinated stop
     def begin_stop(self, s: CycleState, decel_s: float, safe_internal_force_n: float, blind: bool = False) -> None:
@@ -343,60 +457,20 @@ class Controller:
         self._plan_at(s, s.k_frac)
 
     def _plan_at(self, s: CycleState, k_frac: float) -> None:
-        """The object pose, torch-on-object and joints of the plan at a fractional sample (SE(3) geodesic)."""
-        k0 = min(int(k_frac), self.n_samples - 1)
-        k1 = min(k0 + 1, self.n_samples - 1)
-        f = k_frac - k0
-        for src, dst in ((self.T_obj_world, s.T_obj_plan), (self.T_torch_obj, s.T_torch_plan)):
-            A, B = src[k0], src[k1]
-            dst[:] = A
-            if f > 0.0 and k1 != k0:
-                dst[:3, 3] += f * (B[:3, 3] - A[:3, 3])
-                dst[:3, :3] = A[:3, :3] @ pin.exp3(f * pin.log3(A[:3, :3].T @ B[:3, :3]))
-        np.subtract(self.q_plan[k1], self.q_plan[k0], out=s.q_plan_now)
-        s.q_plan_now *= f
-        s.q_plan_now += self.q_plan[k0]
+        """The object pose, torch-on-object and joints of the plan at a fractional sample (SE(3) geodesic:
+        position linearly, rotation A exp(f log(A^T B)) by the compiled log3/exp3). RT-safe."""
+        K.plan_at_kernel(self._P, s._s, float(k_frac), self.n_samples)
 
     def torch_error_fb_m(self, s: CycleState, q_fb_rad: np.ndarray) -> float:
         """Torch distance from the seam from FEEDBACK: the welder's actual TCP against the seam point of the
         object where robot 1's actual TCP holds it (minus the wrist deflection its sensor measures).
 
         It sees the welder lagging, an IK failure or a wrong command; it cannot see a base calibration error,
-        which only a seam sensor would. Real-time safe (two FKs).
+        which only a seam sensor would. Real-time safe (two compiled FKs).
         """
-        kin = self.kin
-        T1 = kin.T_base_world[0] @ kin.models[0].fk_flange(q_fb_rad[0:6]) @ kin.T_tcp_flange[0]
-        T_obj = T1 @ self._T_obj_tcp1
-        R = T_obj[:3, :3]
-        p_obj = T_obj[:3, 3] - R @ (s.h_meas[0:3] * self.grasp_compliance_obj)
-        T_torch = s.T_torch_plan if s.phase == STOPPING else self.T_torch_obj[s.k]
-        p_want = R @ T_torch[:3, 3] + p_obj
-        T3 = kin.T_base_world[2] @ kin.models[2].fk_flange(q_fb_rad[12:18]) @ kin.T_tcp_flange[2]
-        d = T3[:3, 3] - p_want
-        return float(np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
+        return K.torch_error_kernel(self._C, self._P, s._s, s._i, q_fb_rad, s._s[K.S_T_TORCH_PLAN:])
 
 
 def _smoothstep(u: float) -> float:
     """3u^2 - 2u^3: 0 -> 1 with zero slope at both ends."""
     return u * u * (3.0 - 2.0 * u)
-
-
-def _twist_error(T_goal: np.ndarray, T_now: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """[p_goal - p_now; small-angle rotation of R_goal R_now^T], both in the base axes."""
-    out[:3] = T_goal[:3, 3] - T_now[:3, 3]
-    Rg, Rn = T_goal[:3, :3], T_now[:3, :3]
-    E = Rg @ Rn.T
-    out[3] = 0.5 * (E[2, 1] - E[1, 2])
-    out[4] = 0.5 * (E[0, 2] - E[2, 0])
-    out[5] = 0.5 * (E[1, 0] - E[0, 1])
-    return out
-
-
-def _small_rotation(rv: np.ndarray) -> np.ndarray:
-    x, y, z = rv
-    angle = np.sqrt(x * x + y * y + z * z)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rv / angle
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)

@@ -229,12 +229,17 @@ class CoordinationState:
 
     __slots__ = ("outer", "inner", "grasp", "out")
 
-    def __init__(self) -> None:
-        self.outer = ImpedanceState()
-        self.inner = ImpedanceState()
+    def __init__(self, outer: ImpedanceState | None = None, inner: ImpedanceState | None = None,
+                 out: CoordinationOutput | None = None) -> None:
+        """Fresh arrays, or the given ones (views of one preallocated buffer, as the compiled cycle keeps them);
+        a given `out` must have corr_obj = outer.e."""
+        self.outer = ImpedanceState() if outer is None else outer
+        self.inner = ImpedanceState() if inner is None else inner
         self.grasp = GraspWorkspace()
         # corr_obj is the outer loop's own e: no copy needed.
-        self.out = CoordinationOutput(corr_obj=self.outer.e)
+        self.out = CoordinationOutput(corr_obj=self.outer.e) if out is None else out
+        if self.out.corr_obj is not self.outer.e:
+            raise ValueError("CoordinationState: out.corr_obj must be outer.e")
 
     def reset(self) -> None:
         """Zero both loops and the outputs. Real-time safe."""

@@ -554,6 +554,7 @@ class Daemon:
             # The controller's stop continues from what was really sent.
             self.cs.q_cmd[:] = self._q_sub
             self.cs.v_cmd[:] = self.mon.v_prev
+            self.cs.a_cmd[:] = self.mon.a_prev  # the interpolator's jerk limit continues from it
         else:
             self.q_hold[:] = self._q_sub  # a hold converges to where the braking got to
 

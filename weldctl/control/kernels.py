@@ -1,0 +1,892 @@
+"""Compiled (numba) kernels of the controller cycle: estimate, update, solve, interpolate on packed arrays.
+
+The cycle's numbers live in a few flat float64/int64 arrays so that one kernel call does a whole stage: a
+numba call costs ~0.3 us plus ~70 ns per array argument, a small numpy call ~1 us. Layout:
+
+* C (constants of the weld, float64): screw axes of the three robots, fixed frames, gravity models, grasp
+  matrices, impedance gains, joint limits (offsets C_*);
+* P (N, P_COLS) (the plan, one row a sample): planned joints, object pose, torch-on-object, desired resultant,
+  the inverse TCP Jacobians;
+* S (state, float64) and I (state, int64): everything CycleState holds, its arrays being views of S (S_*, I_*).
+
+The algebra repeats the numpy reference operation for operation (weldctl.control.wrench, impedance, gravity
+and the former numpy cycle); tests/test_control_kernels.py holds them together on seeded random inputs.
+No fastmath: results stay IEEE-deterministic, so a lockstep run replays exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+# Phases, the same numbers as weldctl.control.cycle.
+HOLD, ENGAGING, WELDING, RELEASING, STOPPING, DONE = range(6)
+MODE_ADAPTIVE, MODE_CONSTANT, MODE_NONE = 0, 1, 2
+MODE_CODES = {"adaptive": MODE_ADAPTIVE, "constant": MODE_CONSTANT, "none": MODE_NONE}
+CONTACT_FRACTION = 0.1
+CONTACT_MIN_N = 2.0
+IK_ITERATIONS = 4
+IK_TOLERANCE = 1e-6
+# The guard plans its approach with this fraction of the acceleration and jerk limits (see _guard).
+GUARD_MARGIN = 0.8
+
+
+class _Layout:
+    """Consecutive named slices of one flat array (offsets are module constants, frozen into the kernels)."""
+
+    def __init__(self) -> None:
+        self.size = 0
+
+    def add(self, n: int) -> int:
+        at = self.size
+        self.size += n
+        return at
+
+
+# ---------------------------------------------------------------------------------------- constants C
+_c = _Layout()
+C_POE_W = _c.add(54)        # robot i, joint j: axis direction at q = 0 (base frame), 18 i + 3 j
+C_POE_R = _c.add(54)        # a point on that axis
+C_POE_T0 = _c.add(48)       # flange in base at q = 0, 16 i
+C_T_BASE_W = _c.add(48)     # T_base_world
+C_T_W_BASE = _c.add(48)     # T_world_base
+C_T_TCP_FL = _c.add(48)     # T_tcp_flange
+C_GRAV = _c.add(24)         # sensor i: F0 (3), T0 (3), G_w (3), com_s (3), 12 i
+C_R_S_M = _c.add(18)        # sensor frame in m (rotation), 9 i
+C_P_S_M = _c.add(6)
+C_P_GRASP = _c.add(6)
+C_W = _c.add(72)            # grasp matrix W (6x12)
+C_WD = _c.add(72)           # W_dagger (12x6)
+C_VS = _c.add(72)           # V# (6x12)
+C_GAIN = _c.add(84)         # loop l (0 outer, 1 inner): a, zoh, sigma/B, phi_max, rigid, B, max_correction
+C_LAMBDA = _c.add(1)
+C_T_TCP_OBJ = _c.add(32)    # robot 1 and 2 TCP in m
+C_COMPLIANCE = _c.add(3)
+C_H_INT_GOAL = _c.add(6)
+C_VEL = _c.add(18)
+C_ACC = _c.add(18)
+C_JERK = _c.add(18)
+C_JERK_PASS = _c.add(18)    # the jerk a tracked target may have and still pass through (interpolate_axis)
+C_DT = _c.add(1)
+C_RAMP_ENGAGE = _c.add(1)
+C_RAMP_RELEASE = _c.add(1)
+C_T_OBJ_TCP1 = _c.add(16)
+C_SIZE = _c.size
+GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC = (6 * i for i in range(7))
+
+# ---------------------------------------------------------------------------------------- plan P (rows)
+_p = _Layout()
+P_Q = _p.add(18)
+P_T_OBJ = _p.add(16)
+P_T_TORCH = _p.add(16)
+P_HMD = _p.add(6)
+P_JINV = _p.add(108)        # robot i: 36 i, row-major 6x6
+P_COLS = _p.size
+
+# ---------------------------------------------------------------------------------------- state S
+_s = _Layout()
+S_Q_CMD = _s.add(18)
+S_V_CMD = _s.add(18)
+S_A_CMD = _s.add(18)
+S_Q_TARGET = _s.add(18)
+S_H_MEAS = _s.add(12)
+S_H_INT_DES = _s.add(6)
+S_H_EXT_DES = _s.add(6)
+S_H_INT_START = _s.add(6)
+S_H_INT_STOP0 = _s.add(6)
+S_H_INT_SAFE = _s.add(6)
+S_LOOP = _s.add(48)         # loop l: Phi, v, e, eps_prev (6 each), 24 l
+S_CORR_R1 = _s.add(6)
+S_CORR_R2 = _s.add(6)
+S_H_EXT_OBJ = _s.add(6)
+S_H_E = _s.add(12)
+S_H_I = _s.add(12)
+S_H_INT_OBJ = _s.add(6)
+S_EPS_E = _s.add(6)
+S_EPS_I = _s.add(6)
+S_T_OBJ_CMD = _s.add(16)
+S_T_OBJ_HELD = _s.add(16)
+S_T_TCP_CMD = _s.add(48)
+S_T_OBJ_PLAN = _s.add(16)
+S_T_TORCH_PLAN = _s.add(16)
+S_Q_PLAN_NOW = _s.add(18)
+S_Q_PLAN_PREV = _s.add(18)
+S_T_GOAL = _s.add(48)       # the IK goals of the last solve (flange-free TCP goal in each base)
+S_QT_PREV = _s.add(18)      # the interpolator's last target
+S_Q_LAST = _s.add(18)       # and the command and velocity it wrote (to notice a command replaced since)
+S_V_LAST = _s.add(18)
+S_A_LAST = _s.add(18)
+S_PL_PREV = _s.add(18)      # the plan it was about, the plan's velocity and acceleration (finite differences)
+S_PLV_PREV = _s.add(18)
+S_PLA_PREV = _s.add(18)
+S_SCRATCH = _s.add(128)     # working space of the kernels (no heap allocation inside the cycle)
+SC_SE3 = S_SCRATCH + 100    # the part _se3_interp uses (its dst is S)
+S_RAMP = _s.add(1)
+S_STOP_T = _s.add(1)
+S_STOP_TT = _s.add(1)
+S_SIZE = _s.size
+LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS = 0, 6, 12, 18
+
+# ---------------------------------------------------------------------------------------- int state I
+I_PHASE, I_PREV_PHASE, I_K, I_K_SOLVED, I_IK_FAILURES, I_LIMITED, I_CONTACT_OK, I_BLIND, I_FALLBACK = range(9)
+I_SIZE = 9
+
+
+# ======================================================================================== small algebra
+@numba.njit(cache=True)
+def fk_poe(C, robot, q, q_off, R_out, p_out):
+    """Flange of `robot` in its base for joints q[q_off:q_off+6]: product of exponentials (the same screw
+    axes RobotModel derives and verifies against pinocchio at load). Writes R_out (3,3), p_out (3,)."""
+    w0 = C_POE_W + 18 * robot
+    r0 = C_POE_R + 18 * robot
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    p0, p1, p2 = 0.0, 0.0, 0.0
+    for j in range(6):
+        wx, wy, wz = C[w0 + 3 * j], C[w0 + 3 * j + 1], C[w0 + 3 * j + 2]
+        rx, ry, rz = C[r0 + 3 * j], C[r0 + 3 * j + 1], C[r0 + 3 * j + 2]
+        th = q[q_off + j]
+        s = math.sin(th)
+        c1 = 1.0 - math.cos(th)
+        # Rodrigues: Rj = I + s K + (1 - c) K^2, K = skew(w), K^2 = w w^T - I for a unit w.
+        a00 = 1.0 + c1 * (wx * wx - 1.0)
+        a11 = 1.0 + c1 * (wy * wy - 1.0)
+        a22 = 1.0 + c1 * (wz * wz - 1.0)
+        a01 = -s * wz + c1 * wx * wy
+        a10 = s * wz + c1 * wx * wy
+        a02 = s * wy + c1 * wx * wz
+        a20 = -s * wy + c1 * wx * wz
+        a12 = -s * wx + c1 * wy * wz
+        a21 = s * wx + c1 * wy * wz
+        # pj = r - Rj r (rotation about an axis through r)
+        t0 = rx - (a00 * rx + a01 * ry + a02 * rz)
+        t1 = ry - (a10 * rx + a11 * ry + a12 * rz)
+        t2 = rz - (a20 * rx + a21 * ry + a22 * rz)
+        p0, p1, p2 = (p0 + R00 * t0 + R01 * t1 + R02 * t2, p1 + R10 * t0 + R11 * t1 + R12 * t2,
+                      p2 + R20 * t0 + R21 * t1 + R22 * t2)
+        R00, R01, R02 = R00 * a00 + R01 * a10 + R02 * a20, R00 * a01 + R01 * a11 + R02 * a21, \
+            R00 * a02 + R01 * a12 + R02 * a22
+        R10, R11, R12 = R10 * a00 + R11 * a10 + R12 * a20, R10 * a01 + R11 * a11 + R12 * a21, \
+            R10 * a02 + R11 * a12 + R12 * a22
+        R20, R21, R22 = R20 * a00 + R21 * a10 + R22 * a20, R20 * a01 + R21 * a11 + R22 * a21, \
+            R20 * a02 + R21 * a12 + R22 * a22
+    t = C_POE_T0 + 16 * robot
+    for i in range(3):
+        if i == 0:
+            x0, x1, x2 = R00, R01, R02
+        elif i == 1:
+            x0, x1, x2 = R10, R11, R12
+        else:
+            x0, x1, x2 = R20, R21, R22
+        for j in range(3):
+            R_out[i, j] = x0 * C[t + j] + x1 * C[t + 4 + j] + x2 * C[t + 8 + j]
+        p_out[i] = x0 * C[t + 3] + x1 * C[t + 7] + x2 * C[t + 11]
+    p_out[0] += p0
+    p_out[1] += p1
+    p_out[2] += p2
+
+
+@numba.njit(cache=True)
+def fk_flange_one(C, robot, q, out):
+    """Flange pose (4,4) in base: the compiled twin of RobotModel.fk_flange for one configuration."""
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    fk_poe(C, robot, q, 0, R, p)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = R[i, j]
+        out[i, 3] = p[i]
+        out[3, i] = 0.0
+    out[3, 3] = 1.0
+
+
+@numba.njit(cache=True)
+def _mat4(A, a, B, b, out, o):
+    """out[o:o+16] = A[a:a+16] @ B[b:b+16], row-major homogeneous 4x4 (last row [0 0 0 1])."""
+    for i in range(3):
+        x0, x1, x2, x3 = A[a + 4 * i], A[a + 4 * i + 1], A[a + 4 * i + 2], A[a + 4 * i + 3]
+        for j in range(4):
+            out[o + 4 * i + j] = x0 * B[b + j] + x1 * B[b + 4 + j] + x2 * B[b + 8 + j] + x3 * B[b + 12 + j]
+    out[o + 12] = 0.0
+    out[o + 13] = 0.0
+    out[o + 14] = 0.0
+    out[o + 15] = 1.0
+
+
+@numba.njit(cache=True)
+def _rot_vec_add(T, t, v0, v1, v2):
+    """T[:3, 3] += T[:3, :3] @ v for the 4x4 at T[t:t+16]."""
+    d0 = T[t] * v0 + T[t + 1] * v1 + T[t + 2] * v2
+    d1 = T[t + 4] * v0 + T[t + 5] * v1 + T[t + 6] * v2
+    d2 = T[t + 8] * v0 + T[t + 9] * v1 + T[t + 10] * v2
+    T[t + 3] += d0
+    T[t + 7] += d1
+    T[t + 11] += d2
+
+
+@numba.njit(cache=True)
+def log3(R, out):
+    """Rotation vector of R (3,3): the angle from atan2 of the skew part and the trace, stable near 0 and pi."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    x = 0.5 * (R[2, 1] - R[1, 2])
+    y = 0.5 * (R[0, 2] - R[2, 0])
+    z = 0.5 * (R[1, 0] - R[0, 1])
+    s = math.sqrt(x * x + y * y + z * z)
+    c = 0.5 * (tr - 1.0)
+    theta = math.atan2(s, c)
+    if c > -0.99:
+        # theta / sin(theta), its series below 1e-4 rad (relative error < 1e-17)
+        f = 1.0 + theta * theta / 6.0 if theta < 1e-4 else theta / s
+        out[0], out[1], out[2] = f * x, f * y, f * z
+        return
+    # Near pi the skew part vanishes: the axis from the symmetric part, R + R^T = 2 cos I + 2 (1 - cos) n n^T,
+    # taken from its largest diagonal entry, with the sign fixed by the skew part.
+    oc = 1.0 - c
+    d0 = (R[0, 0] - c) / oc
+    d1 = (R[1, 1] - c) / oc
+    d2 = (R[2, 2] - c) / oc
+    if d0 >= d1 and d0 >= d2:
+        n0 = math.sqrt(max(d0, 0.0))
+        n1 = (R[0, 1] + R[1, 0]) / (2.0 * oc * n0)
+        n2 = (R[0, 2] + R[2, 0]) / (2.0 * oc * n0)
+    elif d1 >= d2:
+        n1 = math.sqrt(max(d1, 0.0))
+        n0 = (R[0, 1] + R[1, 0]) / (2.0 * oc * n1)
+        n2 = (R[1, 2] + R[2, 1]) / (2.0 * oc * n1)
+    else:
+        n2 = math.sqrt(max(d2, 0.0))
+        n0 = (R[0, 2] + R[2, 0]) / (2.0 * oc * n2)
+        n1 = (R[1, 2] + R[2, 1]) / (2.0 * oc * n2)
+    if n0 * x + n1 * y + n2 * z < 0.0:
+        n0, n1, n2 = -n0, -n1, -n2
+    out[0], out[1], out[2] = theta * n0, theta * n1, theta * n2
+
+
+@numba.njit(cache=True)
+def exp3(v0, v1, v2, out):
+    """Rotation matrix of the rotation vector v (Rodrigues), series for small angles."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    out[0, 0] = 1.0 - b * (v1 * v1 + v2 * v2)
+    out[1, 1] = 1.0 - b * (v0 * v0 + v2 * v2)
+    out[2, 2] = 1.0 - b * (v0 * v0 + v1 * v1)
+    out[0, 1] = -a * v2 + b * v0 * v1
+    out[1, 0] = a * v2 + b * v0 * v1
+    out[0, 2] = a * v1 + b * v0 * v2
+    out[2, 0] = -a * v1 + b * v0 * v2
+    out[1, 2] = -a * v0 + b * v1 * v2
+    out[2, 1] = a * v0 + b * v1 * v2
+
+
+@numba.njit(cache=True)
+def _se3_interp(A, a, B, b, f, dst, d):
+    """dst = A with position moved by f (B - A) and rotation A exp(f log(A^T B)) (the SE(3)xR3 geodesic)."""
+    for i in range(16):
+        dst[d + i] = A[a + i]
+    M = dst[SC_SE3:SC_SE3 + 9].reshape((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = A[a + i] * B[b + j] + A[a + 4 + i] * B[b + 4 + j] + A[a + 8 + i] * B[b + 8 + j]
+    w = dst[SC_SE3 + 9:SC_SE3 + 12]
+    log3(M, w)
+    E = dst[SC_SE3 + 12:SC_SE3 + 21].reshape((3, 3))
+    exp3(f * w[0], f * w[1], f * w[2], E)
+    for i in range(3):
+        dst[d + 4 * i + 3] += f * (B[b + 4 * i + 3] - A[a + 4 * i + 3])
+        for j in range(3):
+            dst[d + 4 * i + j] = A[a + 4 * i] * E[0, j] + A[a + 4 * i + 1] * E[1, j] + A[a + 4 * i + 2] * E[2, j]
+
+
+# ======================================================================================== estimate
+@numba.njit(cache=True)
+def estimate_kernel(C, S, ft, q_fb):
+    """Gravity-compensated wrenches at the grasps, frame m, robot-on-object, into S[S_H_MEAS:+12]."""
+    R = S[S_SCRATCH:S_SCRATCH + 9].reshape((3, 3))
+    p = S[S_SCRATCH + 9:S_SCRATCH + 12]
+    fo = S[S_SCRATCH + 12:S_SCRATCH + 15]
+    Rsw = S[S_SCRATCH + 15:S_SCRATCH + 24].reshape((3, 3))
+    for i in range(2):
+        fk_poe(C, i, q_fb, 6 * i, R, p)
+        tb = C_T_BASE_W + 16 * i
+        g = C_GRAV + 12 * i
+        # fo = R_s_w^T G_w with R_s_w = R_base_w R_flange_base
+        for r in range(3):
+            for c in range(3):
+                Rsw[r, c] = C[tb + 4 * r] * R[0, c] + C[tb + 4 * r + 1] * R[1, c] + C[tb + 4 * r + 2] * R[2, c]
+        for c in range(3):
+            fo[c] = Rsw[0, c] * C[g + 6] + Rsw[1, c] * C[g + 7] + Rsw[2, c] * C[g + 8]
+        cx, cy, cz = C[g + 9], C[g + 10], C[g + 11]
+        gx, gy, gz = fo[0], fo[1], fo[2]
+        to0 = cy * gz - cz * gy
+        to1 = cz * gx - cx * gz
+        to2 = cx * gy - cy * gx
+        F0 = (ft[i, 0] - gx) - C[g]
+        F1 = (ft[i, 1] - gy) - C[g + 1]
+        F2 = (ft[i, 2] - gz) - C[g + 2]
+        T0 = (ft[i, 3] - to0) - C[g + 3]
+        T1 = (ft[i, 4] - to1) - C[g + 4]
+        T2 = (ft[i, 5] - to2) - C[g + 5]
+        # sensor_to_object: rotate to m, moment to the grasp point, flip the sign
+        rs = C_R_S_M + 9 * i
+        h = S_H_MEAS + 6 * i
+        f0 = C[rs] * F0 + C[rs + 1] * F1 + C[rs + 2] * F2
+        f1 = C[rs + 3] * F0 + C[rs + 4] * F1 + C[rs + 5] * F2
+        f2 = C[rs + 6] * F0 + C[rs + 7] * F1 + C[rs + 8] * F2
+        n0 = C[rs] * T0 + C[rs + 1] * T1 + C[rs + 2] * T2
+        n1 = C[rs + 3] * T0 + C[rs + 4] * T1 + C[rs + 5] * T2
+        n2 = C[rs + 6] * T0 + C[rs + 7] * T1 + C[rs + 8] * T2
+        dx = C[C_P_S_M + 3 * i] - C[C_P_GRASP + 3 * i]
+        dy = C[C_P_S_M + 3 * i + 1] - C[C_P_GRASP + 3 * i + 1]
+        dz = C[C_P_S_M + 3 * i + 2] - C[C_P_GRASP + 3 * i + 2]
+        n0 += dy * f2 - dz * f1
+        n1 += dz * f0 - dx * f2
+        n2 += dx * f1 - dy * f0
+        S[h], S[h + 1], S[h + 2], S[h + 3], S[h + 4], S[h + 5] = -f0, -f1, -f2, -n0, -n1, -n2
+
+
+# ======================================================================================== update
+@numba.njit(cache=True)
+def _split(C, S):
+    """split_into with the constant grasp matrices: h_ext_obj, h_E, h_I, h_int_obj from h_meas."""
+    for r in range(6):
+        acc = 0.0
+        for c in range(12):
+            acc += C[C_W + 12 * r + c] * S[S_H_MEAS + c]
+        S[S_H_EXT_OBJ + r] = acc
+    for r in range(12):
+        acc = 0.0
+        for c in range(6):
+            acc += C[C_WD + 6 * r + c] * S[S_H_EXT_OBJ + c]
+        S[S_H_E + r] = acc
+        S[S_H_I + r] = S[S_H_MEAS + r] - acc
+    for r in range(6):
+        acc = 0.0
+        for c in range(12):
+            acc += C[C_VS + 12 * r + c] * S[S_H_MEAS + c]
+        S[S_H_INT_OBJ + r] = acc
+
+
+@numba.njit(cache=True)
+def _impedance(C, S, loop, eps_at, mode, contact_ok):
+    """impedance_step of loop 0 (outer) or 1 (inner) on the error S[eps_at:+6], state in S[S_LOOP + 24 l]."""
+    g = C_GAIN + 42 * loop
+    st = S_LOOP + 24 * loop
+    lam = C[C_LAMBDA]
+    if mode == MODE_NONE:
+        for a in range(24):
+            S[st + a] = 0.0
+        return
+    for a in range(6):
+        phi = S[st + LOOP_PHI + a]
+        if mode == MODE_ADAPTIVE:
+            if contact_ok:
+                phi += C[g + GAIN_SOB + a] * S[st + LOOP_EPS + a]
+                pm = C[g + GAIN_PHIMAX + a]
+                phi = min(max(phi, -pm), pm)
+        else:
+            phi = 0.0
+        S[st + LOOP_PHI + a] = phi
+        eps = S[eps_at + a]
+        u = (C[g + GAIN_B + a] * phi + eps) * C[g + GAIN_ZOH + a]
+        v = S[st + LOOP_V + a] * C[g + GAIN_A + a] + u
+        e = S[st + LOOP_E + a] + v * lam
+        mc = C[g + GAIN_MAXC + a]
+        if abs(e) > mc:
+            v = 0.0
+        e = min(max(e, -mc), mc)
+        rigid = C[g + GAIN_RIGID + a] != 0.0
+        if rigid:
+            e = 0.0
+            v = 0.0
+        S[st + LOOP_V + a] = v
+        S[st + LOOP_E + a] = e
+        if contact_ok and not rigid:
+            S[st + LOOP_EPS + a] = eps
+        else:
+            S[st + LOOP_EPS + a] = 0.0
+
+
+@numba.njit(cache=True)
+def update_kernel(C, P, S, I, mode, n_samples):
+    """Phase bookkeeping, desired wrenches, both impedance loops and the corrected TCP goals (T_tcp_cmd).
+
+    In STOPPING the caller has advanced the stop (k, stop times, the plan at k_frac) before this call.
+    """
+    phase = I[I_PHASE]
+    if phase != I[I_PREV_PHASE]:
+        # Bumpless transfer (see Controller.update)
+        if phase == ENGAGING:
+            _split(C, S)
+            for a in range(6):
+                S[S_H_INT_START + a] = S[S_H_INT_OBJ + a]
+        elif phase == STOPPING:
+            for a in range(6):
+                S[S_H_INT_STOP0 + a] = S[S_H_INT_DES + a]
+        else:
+            for a in range(6):
+                S[S_H_INT_START + a] = 0.0
+        I[I_PREV_PHASE] = phase
+    if phase == ENGAGING:
+        S[S_RAMP] = min(1.0, S[S_RAMP] + C[C_RAMP_ENGAGE])
+    elif phase == WELDING:
+        if I[I_K] < n_samples - 1:
+            I[I_K] += 1
+    elif phase == RELEASING:
+        S[S_RAMP] = max(0.0, S[S_RAMP] - C[C_RAMP_RELEASE])
+    k = I[I_K]
+    ramp = S[S_RAMP]
+    if phase == STOPPING:
+        u = min(1.0, S[S_STOP_T] / S[S_STOP_TT])
+        u = u * u * (3.0 - 2.0 * u)
+        for a in range(6):
+            S[S_H_INT_DES + a] = (S[S_H_INT_SAFE + a] - S[S_H_INT_STOP0 + a]) * u + S[S_H_INT_STOP0 + a]
+    elif phase == ENGAGING:
+        for a in range(6):
+            S[S_H_INT_DES + a] = (C[C_H_INT_GOAL + a] - S[S_H_INT_START + a]) * ramp + S[S_H_INT_START + a]
+    else:
+        for a in range(6):
+            S[S_H_INT_DES + a] = C[C_H_INT_GOAL + a] * ramp
+    for a in range(6):
+        S[S_H_EXT_DES + a] = P[k, P_HMD + a]
+    h_int_meas = 0.5 * (S[S_H_MEAS + 2] - S[S_H_MEAS + 8])
+    want = S[S_H_INT_DES + 2]
+    contact_ok = not (want > CONTACT_MIN_N and h_int_meas < max(CONTACT_MIN_N, CONTACT_FRACTION * want))
+    I[I_CONTACT_OK] = 1 if contact_ok else 0
+    loops_on = phase == ENGAGING or phase == WELDING or phase == RELEASING or phase == STOPPING
+    m = mode if loops_on else MODE_NONE
+    if not (phase == STOPPING and I[I_BLIND] != 0):
+        _split(C, S)
+        for a in range(6):
+            S[S_EPS_E + a] = S[S_H_EXT_DES + a] - S[S_H_EXT_OBJ + a]
+            S[S_EPS_I + a] = S[S_H_INT_DES + a] - S[S_H_INT_OBJ + a]
+        _impedance(C, S, 0, S_EPS_E, m, contact_ok)
+        _impedance(C, S, 1, S_EPS_I, m, contact_ok)
+        for a in range(6):
+            d = S[S_LOOP + 24 + LOOP_E + a]
+            S[S_CORR_R1 + a] = d * 0.5
+            S[S_CORR_R2 + a] = d * -0.5
+    # The corrected object: T = plan (or the plan at k_frac) moved by the outer correction.
+    T = S_T_OBJ_CMD
+    if phase == STOPPING:
+        for a in range(16):
+            S[T + a] = S[S_T_OBJ_PLAN + a]
+    else:
+        for a in range(16):
+            S[T + a] = P[k, P_T_OBJ + a]
+    co = S_LOOP + LOOP_E  # corr_obj is the outer loop's e
+    _rot_vec_add(S, T, S[co], S[co + 1], S[co + 2])
+    if S[co + 3] != 0.0 or S[co + 4] != 0.0 or S[co + 5] != 0.0:
+        x, y, z = S[co + 3], S[co + 4], S[co + 5]
+        ang = math.sqrt(x * x + y * y + z * z)
+        if ang >= 1e-12:
+            kx, ky, kz = x / ang, y / ang, z / ang
+            sn = math.sin(ang)
+            oc = 1.0 - math.cos(ang)
+            # I + sin K + (1 - cos) K^2, K = skew(k), K^2 = k k^T - I
+            Q = S[S_SCRATCH + 60:S_SCRATCH + 69].reshape((3, 3))
+            Q[0, 0] = 1.0 + oc * (kx * kx - 1.0)
+            Q[1, 1] = 1.0 + oc * (ky * ky - 1.0)
+            Q[2, 2] = 1.0 + oc * (kz * kz - 1.0)
+            Q[0, 1] = -sn * kz + oc * kx * ky
+            Q[1, 0] = sn * kz + oc * kx * ky
+            Q[0, 2] = sn * ky + oc * kx * kz
+            Q[2, 0] = -sn * ky + oc * kx * kz
+            Q[1, 2] = -sn * kx + oc * ky * kz
+            Q[2, 1] = sn * kx + oc * ky * kz
+            for r in range(3):
+                x0, x1, x2 = S[T + 4 * r], S[T + 4 * r + 1], S[T + 4 * r + 2]
+                for c in range(3):
+                    S[T + 4 * r + c] = x0 * Q[0, c] + x1 * Q[1, c] + x2 * Q[2, c]
+    for i in range(2):
+        G = S_T_TCP_CMD + 16 * i
+        _mat4(S, T, C, C_T_TCP_OBJ + 16 * i, S, G)
+        cr = S_CORR_R1 if i == 0 else S_CORR_R2
+        x, y, z = S[cr], S[cr + 1], S[cr + 2]
+        S[G + 3] += S[T] * x + S[T + 1] * y + S[T + 2] * z
+        S[G + 7] += S[T + 4] * x + S[T + 5] * y + S[T + 6] * z
+        S[G + 11] += S[T + 8] * x + S[T + 9] * y + S[T + 10] * z
+    # The torch follows the object where robot 1 holds it (see Controller.update).
+    H = S_T_OBJ_HELD
+    for a in range(16):
+        S[H + a] = S[T + a]
+    d0 = S[S_CORR_R1] - S[S_H_MEAS] * C[C_COMPLIANCE]
+    d1 = S[S_CORR_R1 + 1] - S[S_H_MEAS + 1] * C[C_COMPLIANCE + 1]
+    d2 = S[S_CORR_R1 + 2] - S[S_H_MEAS + 2] * C[C_COMPLIANCE + 2]
+    _rot_vec_add(S, H, d0, d1, d2)
+    if phase == STOPPING:
+        _mat4(S, H, S, S_T_TORCH_PLAN, S, S_T_TCP_CMD + 32)
+    else:
+        # P's row is contiguous: view it as the flat source of the torch pose.
+        _mat4(S, H, P[k], P_T_TORCH, S, S_T_TCP_CMD + 32)
+
+
+# ======================================================================================== solve
+@numba.njit(cache=True)
+def _twist_error(G, R, p, T_tcp, dx, Rn, pn):
+    """[p_goal - p_now; small-angle vee(R_goal R_now^T)] with T_now = [R p] T_tcp (flange -> TCP); Rn (3,3)
+    and pn (3,) are working space."""
+    # T_now = F @ T_tcp (F = [R p])
+    for i in range(3):
+        for j in range(3):
+            Rn[i, j] = R[i, 0] * T_tcp[0, j] + R[i, 1] * T_tcp[1, j] + R[i, 2] * T_tcp[2, j]
+        pn[i] = R[i, 0] * T_tcp[0, 3] + R[i, 1] * T_tcp[1, 3] + R[i, 2] * T_tcp[2, 3] + p[i]
+    dx[0] = G[3] - pn[0]
+    dx[1] = G[7] - pn[1]
+    dx[2] = G[11] - pn[2]
+    # E = Rg Rn^T: only the off-diagonal entries are needed
+    E01 = G[0] * Rn[1, 0] + G[1] * Rn[1, 1] + G[2] * Rn[1, 2]
+    E02 = G[0] * Rn[2, 0] + G[1] * Rn[2, 1] + G[2] * Rn[2, 2]
+    E10 = G[4] * Rn[0, 0] + G[5] * Rn[0, 1] + G[6] * Rn[0, 2]
+    E12 = G[4] * Rn[2, 0] + G[5] * Rn[2, 1] + G[6] * Rn[2, 2]
+    E20 = G[8] * Rn[0, 0] + G[9] * Rn[0, 1] + G[10] * Rn[0, 2]
+    E21 = G[8] * Rn[1, 0] + G[9] * Rn[1, 1] + G[10] * Rn[1, 2]
+    dx[3] = 0.5 * (E21 - E12)
+    dx[4] = 0.5 * (E02 - E20)
+    dx[5] = 0.5 * (E10 - E01)
+
+
+@numba.njit(cache=True)
+def solve_kernel(C, P, S, I):
+    """Differential IK about the plan for all three robots (warm start, <= IK_ITERATIONS quasi-Newton steps
+    with the plan's inverse Jacobian). Robots that do not converge get bit i of I[I_FALLBACK] and their goal
+    (TCP in base) in S[S_T_GOAL + 16 i]; the caller runs the analytic IK for them. Returns I[I_FALLBACK]."""
+    k = I[I_K]
+    ks = I[I_K_SOLVED]
+    stopping = I[I_PHASE] == STOPPING
+    R = S[S_SCRATCH:S_SCRATCH + 9].reshape((3, 3))
+    p = S[S_SCRATCH + 9:S_SCRATCH + 12]
+    dx = S[S_SCRATCH + 12:S_SCRATCH + 18]
+    T_tcp = S[S_SCRATCH + 18:S_SCRATCH + 34].reshape((4, 4))
+    Rn = S[S_SCRATCH + 34:S_SCRATCH + 43].reshape((3, 3))
+    pn = S[S_SCRATCH + 43:S_SCRATCH + 46]
+    mask = 0
+    for i in range(3):
+        G = S[S_T_GOAL + 16 * i:S_T_GOAL + 16 * i + 16]
+        _mat4(C, C_T_W_BASE + 16 * i, S, S_T_TCP_CMD + 16 * i, G, 0)
+        for a in range(16):
+            T_tcp[a // 4, a % 4] = C[C_T_TCP_FL + 16 * i + a]
+        q = S[S_Q_TARGET + 6 * i:S_Q_TARGET + 6 * i + 6]
+        for a in range(6):
+            if not stopping:
+                q[a] += P[k, P_Q + 6 * i + a] - P[ks, P_Q + 6 * i + a]
+            else:
+                q[a] += S[S_Q_PLAN_NOW + 6 * i + a] - S[S_Q_PLAN_PREV + 6 * i + a]
+        J = P_JINV + 36 * i
+        fk_poe(C, i, q, 0, R, p)
+        converged = False
+        for _ in range(IK_ITERATIONS):
+            _twist_error(G, R, p, T_tcp, dx, Rn, pn)
+            err = 0.0
+            for a in range(6):
+                err = max(err, abs(dx[a]))
+            if err < IK_TOLERANCE:
+                converged = True
+                break
+            for r in range(6):
+                acc = 0.0
+                for c in range(6):
+                    acc += P[k, J + 6 * r + c] * dx[c]
+                q[r] += acc
+            fk_poe(C, i, q, 0, R, p)
+        if not converged:
+            _twist_error(G, R, p, T_tcp, dx, Rn, pn)
+            err = 0.0
+            for a in range(6):
+                err = max(err, abs(dx[a]))
+            if err >= IK_TOLERANCE:
+                mask |= 1 << i
+    I[I_K_SOLVED] = k
+    if stopping:
+        for a in range(18):
+            S[S_Q_PLAN_PREV + a] = S[S_Q_PLAN_NOW + a]
+    I[I_FALLBACK] = mask
+    return mask
+
+
+# ======================================================================================== interpolate
+@numba.njit(cache=True)
+def _ramp_out_gain(a, jd, dt):
+    """Velocity the discrete ramp a + jd, a + 2 jd, ..., 0 adds (<= 0) from an acceleration a <= 0."""
+    if a >= 0.0:
+        return 0.0
+    n = math.ceil(-a / jd)  # the n-th step lands on 0 (clipped)
+    m = n - 1.0
+    return dt * (m * a + jd * m * n * 0.5)
+
+
+@numba.njit(cache=True)
+def stop_extent(v, a, A, jd, dt):
+    """How far forward an axis still travels (>= 0) from velocity v and acceleration a (the finite differences
+    of its last step) when it brakes as hard as the limits allow, stepped exactly as the commands are
+    (a' = a -+ jd, v' = v + a' dt, q' = q + v' dt): the deceleration grows by jd a cycle (up to A) until
+    ramping it back out at jd would end at rest, then it is ramped out. The constant-deceleration stretch is
+    summed in closed form, so the loop runs over the two ramps only (<= 2 A / jd + 2 steps)."""
+    x = 0.0
+    x_max = 0.0
+    g_full = _ramp_out_gain(-A, jd, dt)
+    for _ in range(100000):
+        if a <= 0.0 and v + _ramp_out_gain(a, jd, dt) <= 0.0:
+            break
+        if a <= -A and v + g_full > 0.0:
+            # plateau at -A: s steps until the ramp-out fits
+            s = math.ceil((v + g_full) / (A * dt))
+            x += s * v * dt - A * dt * dt * s * (s + 1.0) * 0.5
+            v -= s * A * dt
+            x_max = max(x_max, x)
+            a = -A
+            continue
+        a = max(a - jd, -A)
+        v += a * dt
+        if v <= 0.0:
+            return x_max
+        x += v * dt
+        x_max = max(x_max, x)
+    while v > 0.0:
+        if a >= 0.0:
+            # round-off left a sliver of speed at zero acceleration: one more cycle of it, then at rest
+            return x_max + v * dt
+        a = min(a + jd, 0.0)
+        v += a * dt
+        if v <= 0.0:
+            break
+        x += v * dt
+        x_max = max(x_max, x)
+    return x_max
+
+
+@numba.njit(cache=True)
+def _ramp_cap(dv, jd, dt):
+    """Largest a >= 0 whose discrete ramp-out a, a - jd, ..., (> 0) adds at most dv >= 0 to the velocity,
+    this cycle included: G(a) = dt ((n + 1) a - jd n (n + 1) / 2) <= dv with n = floor(a / jd)."""
+    if dv <= 0.0:
+        return 0.0
+    # the largest n whose segment start G(n jd) = dt jd n (n + 1) / 2 stays within dv
+    n = math.floor(0.5 * (-1.0 + math.sqrt(1.0 + 8.0 * dv / (dt * jd))))
+    G0 = dt * jd * n * (n + 1.0) * 0.5
+    while n > 0 and G0 > dv:  # round-off of the square root
+        n -= 1
+        G0 = dt * jd * n * (n + 1.0) * 0.5
+    return min((dv / dt + jd * n * (n + 1.0) * 0.5) / (n + 1.0), (n + 1.0) * jd)
+
+
+@numba.njit(cache=True)
+def _guard(e, w, b, V, A, J, dt):
+    """The jerk-limited approach of a held target at distance e by an axis at velocity w and acceleration b:
+    the next acceleration (see interpolate_axis)."""
+    jd = J * dt
+    if e != 0.0:
+        sgn = 1.0 if e > 0.0 else -1.0
+    else:
+        # On the target: "forward" is the way the axis moves (or accelerates), which it must brake.
+        sgn = -1.0 if w < 0.0 or (w == 0.0 and b < 0.0) else 1.0
+    # Work toward the target in the positive direction.
+    D = sgn * e
+    ve = sgn * w
+    ae = sgn * b
+    lo = max(-A, ae - jd)
+    hi = min(A, ae + jd)
+    # (b) the velocity limits, both signs
+    cap_hi = _ramp_cap(V - ve, jd, dt) if ve < V else -_ramp_cap(ve - V, jd, dt)
+    cap_lo = -_ramp_cap(V + ve, jd, dt) if ve > -V else _ramp_cap(-V - ve, jd, dt)
+    top = max(lo, min(hi, cap_hi))
+    # (a) braking before the target: the extent after the step minus the distance left grows with x. The
+    # approach is planned with GUARD_MARGIN of the acceleration and jerk, so the rest can absorb a target
+    # that jitters closer (sensor noise in the corrections) without a hard stop and a rebound.
+    Ap = GUARD_MARGIN * A
+    jp = GUARD_MARGIN * jd
+    x = top
+    v1 = ve + x * dt
+    if stop_extent(v1, x, Ap, jp, dt) > D - v1 * dt:
+        x_lo, x_hi = lo, top
+        v1 = ve + x_lo * dt
+        if stop_extent(v1, x_lo, Ap, jp, dt) > D - v1 * dt:
+            x = x_lo
+        else:
+            for _ in range(24):
+                mid = 0.5 * (x_lo + x_hi)
+                v1 = ve + mid * dt
+                if stop_extent(v1, mid, Ap, jp, dt) > D - v1 * dt:
+                    x_hi = mid
+                else:
+                    x_lo = mid
+            x = x_lo
+    x = max(x, cap_lo)
+    return sgn * min(max(x, lo), hi)
+
+
+@numba.njit(cache=True)
+def interpolate_axis(q, v, a, q_t, tracking, v_pl, a_pl, a_pl1, V, A, J, J_pass, dt):
+    """One axis, one cycle: the command (q', v', a') toward the target q_t with |v'| <= V, |a'| <= A and
+    |a' - a| <= J dt, where v' = (q' - q)/dt and a' = (v' - v)/dt (the finite differences the command
+    monitor checks). tracking: the last command was the last target. The target is the plan plus a
+    correction; v_pl, a_pl: the plan's velocity and acceleration this cycle, a_pl1 the last (0 for a held
+    plan), all finite differences.
+
+    While tracking, a target reachable within V, A and J_pass (>= J) passes through exactly. J_pass is the
+    jerk the command monitor accepts: the weld's targets carry sensor noise through the corrections whose
+    finite-difference jerk exceeds J on most cycles (up to ~10 J on the welder), and smoothing it with the
+    guard lags the force loop into oscillation; the guard is for real discontinuities. Otherwise the guard
+    works on the command relative to the plan (what is left of the limits once the plan has its share):
+    the largest acceleration inside the jerk and acceleration limits after which the axis can still
+    (a) brake to rest relative to the plan before reaching the target (stop_extent, exact for the discrete
+    steps: a held target is never passed) and (b) ramp its acceleration out without passing the velocity
+    limit (_ramp_cap). If the state is already infeasible (the target jumped behind a moving axis) it brakes
+    as hard as it may. Arriving from the guard, it lands on the target only where it can stay on it: the
+    velocity relative to the plan at most J dt^2 and the step back to the plan's motion within J dt.
+    Returns (q', v', a')."""
+    v_p = (q_t - q) / dt
+    a_p = (v_p - v) / dt
+    # the plan's share of the limits (a plan within the limits leaves some of each)
+    v_pl1 = v_pl - a_pl * dt
+    j_pl = (a_pl - a_pl1) / dt
+    Vr = max(V - abs(v_pl), 0.05 * V)
+    Ar = max(A - abs(a_pl), 0.05 * A)
+    Jr = max(J - abs(j_pl), 0.05 * J)
+    if abs(v_p) <= V and abs(a_p) <= A and abs(a_p - a) <= J_pass * dt:
+        if tracking:
+            return q_t, v_p, a_p
+        rv = v_p - v_pl
+        if abs(a_p - a) <= J * dt and abs(rv) <= Jr * dt * dt and abs(a_p - a_pl + rv / dt) <= Jr * dt:
+            return q_t, v_p, a_p
+    # relative to the plan: gap, velocity and acceleration
+    b1 = _guard(q_t - q - v_pl * dt, v - v_pl1, a - a_pl1, Vr, Ar, Jr, dt)
+    a_new = b1 + a_pl
+    v_new = v + a_new * dt
+    return q + v_new * dt, v_new, a_new
+
+
+@numba.njit(cache=True)
+def interpolate_kernel(C, P, S, I):
+    """All 18 axes toward S's q_target (interpolate_axis) about the plan the target was solved for (the plan
+    sample k, or the stop's plan at k_frac); writes q_cmd, v_cmd, a_cmd, the histories and I[I_LIMITED]
+    (axes not passed through this cycle)."""
+    dt = C[C_DT]
+    n = 0
+    stopping = I[I_PHASE] == STOPPING
+    k = I[I_K]
+    for j in range(18):
+        q_t = S[S_Q_TARGET + j]
+        p0 = S[S_Q_PLAN_NOW + j] if stopping else P[k, P_Q + j]
+        v_pl = (p0 - S[S_PL_PREV + j]) / dt
+        a_pl = (v_pl - S[S_PLV_PREV + j]) / dt
+        q0 = S[S_Q_CMD + j]
+        a0 = S[S_A_CMD + j]
+        if q0 != S[S_Q_LAST + j] and a0 == S[S_A_LAST + j]:
+            # The command was replaced since (the daemon's substitute for a rejected one) with its velocity but
+            # not its acceleration: continue from the acceleration that implies.
+            a0 = min(max((S[S_V_CMD + j] - S[S_V_LAST + j]) / dt, -C[C_ACC + j]), C[C_ACC + j])
+        q, v, a = interpolate_axis(q0, S[S_V_CMD + j], a0, q_t, q0 == S[S_QT_PREV + j],
+                                   v_pl, a_pl, S[S_PLA_PREV + j], C[C_VEL + j], C[C_ACC + j], C[C_JERK + j],
+                                   C[C_JERK_PASS + j], dt)
+        if q != q_t:
+            n += 1
+        S[S_Q_CMD + j] = q
+        S[S_V_CMD + j] = v
+        S[S_A_CMD + j] = a
+        S[S_QT_PREV + j] = q_t
+        S[S_Q_LAST + j] = q
+        S[S_V_LAST + j] = v
+        S[S_A_LAST + j] = a
+        S[S_PL_PREV + j] = p0
+        S[S_PLV_PREV + j] = v_pl
+        S[S_PLA_PREV + j] = a_pl
+    I[I_LIMITED] = n
+
+
+# ======================================================================================== whole cycle / misc
+@numba.njit(cache=True)
+def cycle_kernel(C, P, S, I, ft, q_fb, mode, n_samples):
+    """estimate + update + solve, and interpolate unless a robot needs the analytic IK (then the caller
+    finishes the solve and interpolates). Returns the fallback mask. Not for STOPPING (see Controller.step)."""
+    estimate_kernel(C, S, ft, q_fb)
+    update_kernel(C, P, S, I, mode, n_samples)
+    mask = solve_kernel(C, P, S, I)
+    if mask == 0:
+        interpolate_kernel(C, P, S, I)
+    return mask
+
+
+@numba.njit(cache=True)
+def plan_at_kernel(P, S, k_frac, n_samples):
+    """The plan at a fractional sample: object pose and torch-on-object on the SE(3) geodesic between the two
+    samples, joints linearly. Writes S's T_obj_plan, T_torch_plan, q_plan_now."""
+    k0 = min(int(k_frac), n_samples - 1)
+    k1 = min(k0 + 1, n_samples - 1)
+    f = k_frac - k0
+    for src, dst in ((P_T_OBJ, S_T_OBJ_PLAN), (P_T_TORCH, S_T_TORCH_PLAN)):
+        if f > 0.0 and k1 != k0:
+            _se3_interp(P[k0], src, P[k1], src, f, S, dst)
+        else:
+            for a in range(16):
+                S[dst + a] = P[k0, src + a]
+    for a in range(18):
+        S[S_Q_PLAN_NOW + a] = (P[k1, P_Q + a] - P[k0, P_Q + a]) * f + P[k0, P_Q + a]
+
+
+@numba.njit(cache=True)
+def torch_error_kernel(C, P, S, I, q_fb, T_torch_plan_stop):
+    """Torch distance from the seam from feedback (see Controller.torch_error_fb_m)."""
+    o = S_SCRATCH
+    R = S[o:o + 9].reshape((3, 3))
+    p = S[o + 9:o + 12]
+    F = S[o + 12:o + 28]
+    T1 = S[o + 28:o + 44]
+    W = S[o + 44:o + 60]
+    T_obj = S[o + 60:o + 76]
+    # robot 1's TCP in the world, then the object where it holds it
+    fk_poe(C, 0, q_fb, 0, R, p)
+    for i in range(3):
+        for j in range(3):
+            F[4 * i + j] = R[i, j]
+        F[4 * i + 3] = p[i]
+    F[12], F[13], F[14], F[15] = 0.0, 0.0, 0.0, 1.0
+    _mat4(C, C_T_BASE_W, F, 0, W, 0)
+    _mat4(W, 0, C, C_T_TCP_FL, T1, 0)
+    _mat4(T1, 0, C, C_T_OBJ_TCP1, T_obj, 0)
+    c0 = S[S_H_MEAS] * C[C_COMPLIANCE]
+    c1 = S[S_H_MEAS + 1] * C[C_COMPLIANCE + 1]
+    c2 = S[S_H_MEAS + 2] * C[C_COMPLIANCE + 2]
+    po = S[o + 76:o + 79]
+    for i in range(3):
+        po[i] = T_obj[4 * i + 3] - (T_obj[4 * i] * c0 + T_obj[4 * i + 1] * c1 + T_obj[4 * i + 2] * c2)
+    if I[I_PHASE] == STOPPING:
+        t0, t1, t2 = T_torch_plan_stop[3], T_torch_plan_stop[7], T_torch_plan_stop[11]
+    else:
+        k = I[I_K]
+        t0, t1, t2 = P[k, P_T_TORCH + 3], P[k, P_T_TORCH + 7], P[k, P_T_TORCH + 11]
+    fk_poe(C, 2, q_fb, 12, R, p)
+    for i in range(3):
+        for j in range(3):
+            F[4 * i + j] = R[i, j]
+        F[4 * i + 3] = p[i]
+    _mat4(C, C_T_BASE_W + 32, F, 0, W, 0)
+    _mat4(W, 0, C, C_T_TCP_FL + 32, T1, 0)
+    d2 = 0.0
+    for i in range(3):
+        want = T_obj[4 * i] * t0 + T_obj[4 * i + 1] * t1 + T_obj[4 * i + 2] * t2 + po[i]
+        d = T1[4 * i + 3] - want
+        d2 += d * d
+    return math.sqrt(d2)
+
+
+def warm_up(C, P, S, I, mode: int, n_samples: int) -> None:
+    """Compile (or load from the cache) every kernel by running it once on copies: never lazily in the cycle."""
+    S2, I2 = S.copy(), I.copy()
+    ft = np.zeros((2, 6))
+    q = S2[S_Q_CMD:S_Q_CMD + 18].copy()
+    cycle_kernel(C, P, S2, I2, ft, q, mode, n_samples)
+    estimate_kernel(C, S2, ft, q)
+    update_kernel(C, P, S2, I2, mode, n_samples)
+    solve_kernel(C, P, S2, I2)
+    interpolate_kernel(C, P, S2, I2)
+    plan_at_kernel(P, S2, 0.5 if n_samples > 1 else 0.0, n_samples)
+    torch_error_kernel(C, P, S2, I2, q, S2[S_T_TORCH_PLAN:S_T_TORCH_PLAN + 16])
+    out = np.empty((4, 4))
+    fk_flange_one(C, 0, q, out)
