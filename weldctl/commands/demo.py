@@ -23,7 +23,11 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def _spawn(args, log_path: Path, ready: str, timeout_s: float = 60.0) -> subprocess.Popen:
+# Generous: on a fresh machine the first start compiles the numba kernels (cached afterwards).
+SPAWN_TIMEOUT_S = 300.0
+
+
+def _spawn(args, log_path: Path, ready: str, timeout_s: float = SPAWN_TIMEOUT_S) -> subprocess.Popen:
     """Start a weldctl subprocess; wait until it prints `ready` (its stderr goes to log_path)."""
     log = open(log_path, "wb")
     proc = subprocess.Popen([sys.executable, "-m", "weldctl.cli", *args], stdout=subprocess.PIPE, stderr=log,
@@ -55,13 +59,12 @@ def _stop(proc: subprocess.Popen | None) -> int | None:
 def run(args) -> int:
     import numpy as np
 
-    from weldctl.commands.daemon import save_gravity
+    from weldctl.commands.calibrate_ft import calibrate
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner
     from weldctl.runtime.ipc import IpcClient
     from weldctl.runtime.telemetry import read_telemetry
     from weldctl.scenario import load_scenario
-    from weldctl.sim.calibration import simulate_calibration
     from weldctl.sim.cell import cell_toml_with_ports, free_ports
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="weldctl-demo-"))
@@ -74,8 +77,6 @@ def run(args) -> int:
     say(f"demo: planning the weld ({work})")
     plan = Planner(scenario.cell).plan(optimise=False)
     plan.save(work / "plan")
-    # The wrist sensors' calibration as the simulated sensors would give it (bias, gripper mass, centre).
-    save_gravity(work / "gravity.json", [simulate_calibration(scenario.cell, i, scenario.spec.seed) for i in range(2)])
     sock = work / "weldctl.sock"
     telemetry = work / "telemetry.msgpack"
     cellp = daemon = None
@@ -83,12 +84,13 @@ def run(args) -> int:
     completed = False
     try:
         say("demo: starting sim-cell and the daemon")
+        # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
-                        str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0"],
-                       work / "sim-cell.log", "sim-cell ready")
+                        str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
+                        "--released"], work / "sim-cell.log", "sim-cell ready")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
                          "--gravity", str(work / "gravity.json")], work / "daemon.log", "weldctl daemon ready")
-        with IpcClient(sock, timeout_s=5.0) as client:
+        with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
             def wait_for(states, label):
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < STATE_TIMEOUT_S:
@@ -109,6 +111,17 @@ def run(args) -> int:
             client.call("record", path=str(telemetry))
             client.call("enable")
             wait_for({"enabled"}, "enable")
+            # `weldctl calibrate-ft`, through the same function: wrists through 10 orientations, fit, load.
+            def cal_progress(p):
+                if not args.json:
+                    sys.stderr.write(f"\r  calibrate-ft: pose {min(p['pose'] + 1, p['poses'])}/{p['poses']} "
+                                     f"{p['phase']:8s}   ")
+                    sys.stderr.flush()
+
+            calibration = calibrate(client, scenario.cell, 10, work / "gravity.json", progress=cal_progress)
+            if not args.json:
+                sys.stderr.write("\n")
+            sim.call("grasp")  # the operator closes the grippers on the pipes
             client.call("approach")
             wait_for({"ready"}, "approach")
             client.call("weld")
@@ -139,6 +152,8 @@ def run(args) -> int:
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
             "telemetry_records": len(records),
+            "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",
+                                               "condition")} for s in calibration["sensors"]],
             "telemetry_dropped": status["telemetry_dropped"],
             "note": "internal force from the daemon's own sensor estimate; torch error needs the plant's truth "
                     "(see `weldctl sim`)",
