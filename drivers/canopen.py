@@ -224,6 +224,15 @@ def _socketcand_bus_class():
                 filled = True
             return out
 
+        def fileno(self) -> int:
+            """The TCP socket's descriptor, for a caller that select()s on several buses (python-can's
+            client has none)."""
+            return self._sock.fileno()
+
+        def pending(self) -> bool:
+            """True if frames were parsed but not yet taken (recv_frames() returns them without a read)."""
+            return self._rx_head < len(self._rx)
+
         def _pop(self):
             rx = self._rx
             if self._rx_head >= len(rx):
@@ -532,6 +541,17 @@ class CanopenServoGroup(Cia402Group):
 
     def _who(self, i: int) -> str:
         return f"drive node {self.node_ids[i]} ({self.axis_names[i]})"
+
+    def fileno(self) -> int:
+        """The bus's socket descriptor, so a caller outside the cycle (a benchmark waiting for the TPDOs)
+        can select() on it; -1 when the bus has none or is closed."""
+        bus = self._bus
+        if bus is None:
+            return -1
+        try:
+            return int(bus.fileno())
+        except (NotImplementedError, AttributeError, OSError, ValueError):
+            return -1
 
     # ------------------------------------------------------------------ cycle
     def read(self) -> AxisFeedback:

@@ -104,9 +104,10 @@ def encode_record(seq: int, ft_seq: int, status: int, counts: Sequence[int]) -> 
     if len(counts) != 6:
         raise ValueError(f"an RDT record carries 6 counts, got {len(counts)}")
     values = [int(c) for c in counts]
-    for c in values:
-        if not _I32_MIN <= c <= _I32_MAX:
-            raise ValueError(f"count {c} does not fit an int32")
+    if min(values) < _I32_MIN or max(values) > _I32_MAX:  # one C-level pass; then name the first culprit
+        for c in values:
+            if not _I32_MIN <= c <= _I32_MAX:
+                raise ValueError(f"count {c} does not fit an int32")
     return _RECORD.pack(int(seq) % _U32, int(ft_seq) % _U32, int(status) % _U32, *values)
 
 
@@ -129,12 +130,11 @@ def wrench_to_counts(
     force_n: Sequence[float], torque_nm: Sequence[float], counts_per_n: float, counts_per_nm: float
 ) -> list[int]:
     """Six int32 counts, rounded to nearest and saturated at the int32 limits (as a sensor ADC clips)."""
-    out: list[int] = []
-    for value, scale in ((v, counts_per_n) for v in force_n[:3]):
-        out.append(_saturate_i32(value * scale))
-    for value, scale in ((v, counts_per_nm) for v in torque_nm[:3]):
-        out.append(_saturate_i32(value * scale))
-    return out
+    # _saturate_i32 written out inline: this runs for every record the emulator sends (1 kHz per sensor).
+    return [0 if (x := v * counts_per_n) != x else _I32_MAX if x >= _I32_MAX else _I32_MIN if x <= _I32_MIN
+            else int(round(x)) for v in force_n[:3]] \
+        + [0 if (x := v * counts_per_nm) != x else _I32_MAX if x >= _I32_MAX else _I32_MIN if x <= _I32_MIN
+           else int(round(x)) for v in torque_nm[:3]]
 
 
 def _saturate_i32(x: float) -> int:
@@ -244,6 +244,7 @@ class OptoForceSensor:
         self.port = port
         self.counts_per_n = float(counts_per_n)
         self.counts_per_nm = float(counts_per_nm)
+        self._wrench_scale = np.array([self.counts_per_n] * 3 + [self.counts_per_nm] * 3)
         self.rate_hz = BASE_RATE_HZ / self._rate_div
         self.filter_code = filter_code
         self.hardware_bias = hardware_bias
@@ -340,12 +341,13 @@ class OptoForceSensor:
         if not self._fresh:
             return None
         self._fresh = False
-        c = self._last_counts
-        force_n = np.array(c[0:3], dtype=float) / self.counts_per_n
-        torque_nm = np.array(c[3:6], dtype=float) / self.counts_per_nm
-        # The sample is frozen; so are its arrays, since consumers share it.
-        force_n.flags.writeable = False
-        torque_nm.flags.writeable = False
+        # One array for the six values (the same IEEE quotients as two), frozen before its two views are
+        # taken, so they are read-only too: the sample is frozen, since consumers share it.
+        wrench = np.array(self._last_counts, dtype=float)
+        wrench /= self._wrench_scale
+        wrench.flags.writeable = False
+        force_n = wrench[0:3]
+        torque_nm = wrench[3:6]
         return WrenchSample(
             t_s=self._last_t_s,
             seq=self._last_seq,
@@ -363,7 +365,8 @@ class OptoForceSensor:
         """
         counters = self._counters
         counters["received"] += 1
-        if self._peer is not None and tuple(source[:2]) != self._peer:
+        peer = self._peer
+        if peer is not None and source != peer and tuple(source[:2]) != peer:  # IPv6 sources carry 4 fields
             counters["foreign_source"] += 1
             return False
         if len(data) != RECORD_LEN:

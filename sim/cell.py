@@ -26,7 +26,9 @@ emulator only extrapolates at constant velocity). Every tick the loop
    target with the plant's real lag.
 
 Waiting between ticks is a select() on the socketcand sockets with a microsecond timeout, so a SYNC from the
-daemon is answered (TPDOs) as soon as it arrives rather than at the next tick.
+daemon is answered (TPDOs) as soon as it arrives rather than at the next tick; such a wake-up steps only the
+buses that received frames, and a tick polls the sockets once more after the plant step, so a SYNC that
+came in during the step waits for no more than that.
 """
 
 from __future__ import annotations
@@ -207,7 +209,8 @@ class SimCell:
         self.server: SocketcandServer | None = None
         self.sensors: list[FtSensorEmulator] = []
         self.ipc: IpcServer | None = None
-        self.handlers: dict[str, Callable[[dict], object]] = {"status": self._h_status, "inject": self._h_inject}
+        self.handlers: dict[str, Callable[[dict], object]] = {"status": self._h_status, "inject": self._h_inject,
+                                                              "release": self._h_release, "grasp": self._h_grasp}
         self.injectors: dict[str, Callable[[str, str, dict], object]] = {
             **dict.fromkeys(_SENSOR_INJECT, self._inject_sensor),
             **dict.fromkeys(_DRIVE_INJECT, self._inject_drive),
@@ -356,7 +359,9 @@ class SimCell:
         except (OSError, ValueError):  # a client closed since the list was taken: serve it (drops it)
             ready = True
         if ready:
-            self.server.poll(self.clock(), 0.0)
+            # Only the buses that received frames are stepped, so their answers (TPDOs to a SYNC) leave
+            # now; every bus is stepped at each tick anyway.
+            self.server.poll(self.clock(), 0.0, step_all=False)
 
     def tick(self, now_s: float, n_ticks: int = 1) -> None:
         """One plant chunk of n_ticks: drive frames in, commands to the plant, plant step, feedback back into
@@ -367,6 +372,9 @@ class SimCell:
         self.plant.step(self.plant.t_s, q_cmd, n_ticks * self.tick_s)
         self.ticks += n_ticks
         self._feedback()
+        # Frames that came in during the plant step are answered now rather than after the rest of the tick
+        # (one epoll_wait when none did): a SYNC then waits for at most the plant step, not the whole tick.
+        server.poll(self.clock(), 0.0, step_all=False)
         self._take_samples()
         for em in self.sensors:
             em.poll(now_s)
@@ -396,18 +404,19 @@ class SimCell:
         return q_cmd
 
     def _feedback(self) -> None:
-        q = self.plant.q_fb_rad
-        qd = self.plant.qd_fb_rad_s
+        q = self.plant.q_fb_rad.tolist()  # Python floats: the same IEEE products as per-element numpy scalars
+        qd = self.plant.qd_fb_rad_s.tolist()
         for ax in self.axes:
-            ax.drive.pos_counts = float(q[ax.j] * ax.cpr)
-            ax.drive.vel_counts_s = float(qd[ax.j] * ax.cpr)
+            d = ax.drive
+            d.pos_counts = q[ax.j] * ax.cpr
+            d.vel_counts_s = qd[ax.j] * ax.cpr
 
     def _take_samples(self) -> None:
         for i in range(2):
             s = self.plant.sensor_sample(i)
             if s is not None:
                 self._newest[i] = s
-                self._wrench[i] = (tuple(float(v) for v in s.force_n), tuple(float(v) for v in s.torque_nm))
+                self._wrench[i] = (tuple(s.force_n.tolist()), tuple(s.torque_nm.tolist()))  # Python floats
 
     def _source(self, i: int):
         def source(t_s: float):
@@ -459,6 +468,7 @@ class SimCell:
             "tick_work_mean_s": self.tick_work_sum_s / self.ticks if self.ticks else 0.0,
             "cpu_fraction": cpu / wall if wall > 0 else 0.0,
             "internal_force_n": self.plant.internal_force_n(), "contact_ok": bool(self.plant.contact_ok),
+            "grasped": self.plant.grasped,
             "drives_enabled": self.drives_enabled(), "drives_total": len(self.axes),
             "q_fb_rad": [float(v) for v in self.plant.q_fb_rad], "q0_rad": [float(v) for v in self.q0_rad],
             "buses": buses, "socketcand": dict(self.server.counters) if self.server else {},
@@ -479,6 +489,16 @@ class SimCell:
 
     def _h_status(self, args: dict) -> dict:
         return self.status()
+
+    def _h_release(self, args: dict) -> dict:
+        """Open both grippers: the pipes rest in their fixture, the sensors see the grippers (calibrate-ft)."""
+        self.plant.set_grasped(False)
+        return {"grasped": self.plant.grasped}
+
+    def _h_grasp(self, args: dict) -> dict:
+        """Close both grippers where the flanges are now (the grasp offset is re-captured: no force step)."""
+        self.plant.set_grasped(True)
+        return {"grasped": self.plant.grasped}
 
     def _h_inject(self, args: dict) -> object:
         kind = args.get("kind")

@@ -66,6 +66,12 @@ _PDO_INVALID = 0x80000000
 _N_PDO = 4
 _TORQUE_STATES = (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE,
                   DriveState.FAULT_REACTION_ACTIVE)
+_NO_CW_STATES = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE, DriveState.NOT_READY_TO_SWITCH_ON)
+# apply_commanded_transition() memo: a pure function of (state, controlword), evaluated at every frame.
+_TRANSITION_MEMO: dict[tuple[DriveState, int], DriveState] = {}
+# Bumped whenever any drive changes what it listens to (PDO/SYNC COB-IDs, heartbeat consumer, frame loss)
+# or a drive is built: DriveBus rebuilds its per-COB-ID routing table when it sees a new value.
+_ROUTE_EPOCH = [0]
 
 
 @dataclass
@@ -144,6 +150,8 @@ class CiA402Drive:
         self.emcy_log: list[tuple[float, int]] = []  # (time, error code) of every EMCY sent
         self._outbox: list[Frame] = []
         self._t: float | None = None  # None until powered on by the first call
+        # The time of the last _advance that changed nothing it would re-check; see _advance.
+        self._settled_t: float | None = None
         self.pos_counts = float(self.config.initial_pos_counts)
         self.vel_counts_s = 0.0
         # injections
@@ -152,6 +160,7 @@ class CiA402Drive:
         self._stale_tpdo: dict[int, bytes] = {}
         self._fault_persistent = False
         self._power_on()
+        _ROUTE_EPOCH[0] += 1
 
     # ------------------------------------------------------------------ object dictionary
     def _build_od(self) -> dict[tuple[int, int], _Entry]:
@@ -221,7 +230,25 @@ class CiA402Drive:
         self._rpdo_pending: list[bytes | None] = [None] * _N_PDO
 
     def _power_on(self) -> None:
-        self.od = self._build_od()
+        self.od = od = self._build_od()
+        # The entries the cyclic path touches, held directly: the dictionary never gains or loses keys
+        # after _build_od, so these stay the objects od[...] returns.
+        self._e_sync_cob = od[(0x1005, 0)]
+        self._e_cycle_us = od[(0x1006, 0)]
+        self._e_hb_consumer = od[(0x1016, 1)]
+        self._e_hb_producer = od[(0x1017, 0)]
+        self._e_cw = od[(0x6040, 0)]
+        self._e_sw = od[(0x6041, 0)]
+        self._e_mode = od[(0x6060, 0)]
+        self._e_mode_display = od[(0x6061, 0)]
+        self._e_pos = od[(0x6064, 0)]
+        self._e_fe_window = od[(0x6065, 0)]
+        self._e_fe_timeout = od[(0x6066, 0)]
+        self._e_vel = od[(0x606C, 0)]
+        self._e_target = od[(0x607A, 0)]
+        self._e_fe = od[(0x60F4, 0)]
+        self._e_error_code = od[(0x603F, 0)]
+        self._e_qs_option = od[(0x605A, 0)]
         self.state = DriveState.NOT_READY_TO_SWITCH_ON
         self.nmt_state = NMT_BOOTUP
         self._boot_done_t: float | None = None
@@ -239,9 +266,42 @@ class CiA402Drive:
         self._reset_comm_params()
 
     def _rebuild_pdo_tables(self) -> None:
-        """Cache the (index, sub, fmt) layout of every PDO from the mapping parameters."""
+        """Cache what the cyclic path needs from the communication objects: the (index, sub, fmt) layout of
+        every PDO, one precompiled struct per PDO, RPDO number by COB-ID, the valid TPDOs, the SYNC COB-ID.
+        Called whenever an object in 0x1000..0x1FFF changes."""
+        od = self.od
         self._rpdo_layout = [self._layout(0x1600 + k) for k in range(_N_PDO)]
         self._tpdo_layout = [self._layout(0x1A00 + k) for k in range(_N_PDO)]
+        self._rpdo_struct = [struct.Struct("<" + "".join(f for _, _, f in lay)) for lay in self._rpdo_layout]
+        self._rpdo_ttype = [od[(0x1400 + k, 2)] for k in range(_N_PDO)]
+        self._rpdo_of_cob: dict[int, int] = {}
+        for k in range(_N_PDO):
+            cob = od[(0x1400 + k, 1)].value
+            if not cob & _PDO_INVALID:
+                self._rpdo_of_cob.setdefault(cob & 0x7FF, k)  # the lowest valid RPDO wins, as a scan would
+        # (k, COB-ID, transmission type entry, struct, mapped entries) of every valid TPDO, in order.
+        self._tpdo_active = []
+        for k in range(_N_PDO):
+            cob = od[(0x1800 + k, 1)].value
+            if not cob & _PDO_INVALID:
+                lay = self._tpdo_layout[k]
+                self._tpdo_active.append((k, cob & 0x7FF, od[(0x1800 + k, 2)],
+                                          struct.Struct("<" + "".join(f for _, _, f in lay)),
+                                          [od[(i, s)] for i, s, _ in lay]))
+        self._sync_cob = od[(0x1005, 0)].value & 0x7FF
+        _ROUTE_EPOCH[0] += 1
+
+    def listens_to(self, arbitration_id: int) -> bool:
+        """Whether a standard frame with this id can change the drive beyond its clock and rx counters
+        (DriveBus routes by it): NMT, its SYNC, its SDO request, a heartbeat it consumes, its valid
+        RPDOs; every frame while frame loss is injected (each received frame draws from the RNG)."""
+        arb = arbitration_id
+        if self.frame_loss_fraction or arb == 0x000 or arb == self._sync_cob or arb == 0x600 + self.node_id:
+            return True
+        if 0x700 <= arb <= 0x77F:
+            producer = self._e_hb_consumer.value >> 16
+            return arb - 0x700 in (producer & 0x7F, producer & 0xFF)
+        return arb in self._rpdo_of_cob
 
     def _layout(self, map_index: int) -> list[tuple[int, int, str]]:
         out = []
@@ -258,6 +318,7 @@ class CiA402Drive:
 
     def od_write(self, index: int, subindex: int, value: int, now_s: float | None = None) -> int:
         """Write an object as the SDO server would; returns 0 or the SDO abort code."""
+        self._settled_t = None
         return self._sdo_write(index, subindex, value, self._t if now_s is None else now_s)
 
     # ------------------------------------------------------------------ public views
@@ -265,7 +326,7 @@ class CiA402Drive:
     def statusword(self) -> int:
         """The statusword the drive reports now (0x6041)."""
         sw = STATUSWORD_OF_STATE[self.state] | SW_REMOTE
-        if self.state is DriveState.OPERATION_ENABLED and self.od[(0x6061, 0)].value == MODE_CSP:
+        if self.state is DriveState.OPERATION_ENABLED and self._e_mode_display.value == MODE_CSP:
             sw |= SW_CSP_FOLLOWS_TARGET
             if abs(self._ref - self.pos_counts) < 10 and abs(self.vel_counts_s) < 100:
                 sw |= SW_TARGET_REACHED
@@ -281,22 +342,24 @@ class CiA402Drive:
         return self._ref
 
     def _refresh_live(self) -> None:
-        self.od[(0x6041, 0)].value = self.statusword
-        self.od[(0x6064, 0)].value = _clip_i32(round(self.pos_counts))
-        self.od[(0x606C, 0)].value = _clip_i32(round(self.vel_counts_s))
-        self.od[(0x60F4, 0)].value = _clip_i32(round(self._ref - self.pos_counts))
-        self.od[(0x6061, 0)].value = self.od[(0x6060, 0)].value
-        self.od[(0x603F, 0)].value = self._fault_code
+        self._e_sw.value = self.statusword
+        self._e_pos.value = _round_i32(self.pos_counts)
+        self._e_vel.value = _round_i32(self.vel_counts_s)
+        self._e_fe.value = _round_i32(self._ref - self.pos_counts)
+        self._e_mode_display.value = self._e_mode.value
+        self._e_error_code.value = self._fault_code
 
     # ------------------------------------------------------------------ injections
     def inject_fault(self, code: int = 0x2310, persistent: bool = False, now_s: float | None = None) -> None:
         """Raise a drive fault: EMCY `code`, fault reaction, FAULT. `persistent` survives fault reset."""
+        self._settled_t = None
         self._fault_persistent = persistent
         self._fault_injected = True
         self._raise_fault(code, self._t if now_s is None else now_s)
 
     def clear_fault_injection(self) -> None:
         """Let the next fault reset succeed again after a persistent injected fault."""
+        self._settled_t = None
         self._fault_persistent = False
 
     def inject_emcy(self, code: int, register: int = 0x01, vendor: bytes = b"") -> None:
@@ -315,6 +378,7 @@ class CiA402Drive:
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"frame loss fraction {fraction} outside 0..1")
         self.frame_loss_fraction = float(fraction)
+        _ROUTE_EPOCH[0] += 1
 
     # ------------------------------------------------------------------ host loop interface
     def on_frame(self, arbitration_id: int, data, now_s: float) -> None:
@@ -325,18 +389,8 @@ class CiA402Drive:
         except (TypeError, ValueError, OverflowError):
             self.counters["rx_malformed"] += 1
             return
-        # A SYNC or heartbeat being handled now arrived at the latest now: note it before the watchdogs run,
-        # so frames that queued while the host loop stalled do not count as lost.
-        if self._sync_seen and arb == self.od[(0x1005, 0)].value & 0x7FF:
-            try:
-                self._last_sync_t = max(self._last_sync_t, float(now_s))
-            except (TypeError, ValueError):
-                pass
-        elif self._hb_armed and 0x700 <= arb <= 0x77F and arb - 0x700 == (self.od[(0x1016, 1)].value >> 16) & 0x7F:
-            try:
-                self._hb_last_t = max(self._hb_last_t, float(now_s))
-            except (TypeError, ValueError):
-                pass
+        if self._sync_seen or self._hb_armed:  # note_arrival, tested inline first: this runs for every frame
+            self.note_arrival(arb, now_s)
         self._advance(now_s)
         if not 0 <= arb <= 0x7FF or len(payload) > 8:
             self.counters["rx_ignored"] += 1
@@ -348,19 +402,44 @@ class CiA402Drive:
         nid = self.node_id
         if arb == 0x000:
             self._on_nmt(payload, now_s)
-        elif arb == self.od[(0x1005, 0)].value & 0x7FF:
+        elif arb == self._sync_cob:
+            before = (self.state, self.nmt_state, self._cw_armed, self._ramp_vel is None)
             self._on_sync(payload, now_s)
+            # The SYNC's TPDOs and the RPDO data it actuates leave an advance at now a no-op unless they
+            # changed one of these (the controlword evaluation inside has already run).
+            if self._settled_t == now_s and before == (self.state, self.nmt_state, self._cw_armed,
+                                                       self._ramp_vel is None):
+                return
         elif arb == 0x600 + nid:
             self._on_sdo(payload, now_s)
         elif 0x700 <= arb <= 0x77F:
-            self._on_heartbeat(arb - 0x700, payload, now_s)
+            self._on_heartbeat(arb - 0x700, payload, now_s)  # arms or feeds the watchdog at now: settled stays
+            return
         else:
-            for k in range(_N_PDO):
-                cob = self.od[(0x1400 + k, 1)].value
-                if not cob & _PDO_INVALID and arb == cob & 0x7FF:
-                    self._on_rpdo(k, payload, now_s)
-                    return
-            self.counters["rx_ignored"] += 1
+            k = self._rpdo_of_cob.get(arb)
+            if k is not None:
+                self._on_rpdo(k, payload, now_s)  # unsettles itself when it acts at once
+            else:
+                self.counters["rx_ignored"] += 1
+            return
+        self._settled_t = None
+
+    def note_arrival(self, arbitration_id: int, now_s: float) -> None:
+        """A SYNC or a consumed heartbeat with this id arrived at the latest now_s: feed its watchdog before
+        any watchdog runs, so frames that queued while the host loop stalled do not count as lost. on_frame
+        does it for its own frame; a host handing over a backlog calls it for the whole batch first
+        (DriveBus.note_arrivals), since the first frame of the batch already runs the watchdogs."""
+        arb = arbitration_id
+        if self._sync_seen and arb == self._sync_cob:
+            try:
+                self._last_sync_t = max(self._last_sync_t, float(now_s))
+            except (TypeError, ValueError):
+                pass
+        elif self._hb_armed and 0x700 <= arb <= 0x77F and arb - 0x700 == (self._e_hb_consumer.value >> 16) & 0x7F:
+            try:
+                self._hb_last_t = max(self._hb_last_t, float(now_s))
+            except (TypeError, ValueError):
+                pass
 
     def step(self, now_s: float) -> list[Frame]:
         """Advance to now_s and return the frames the drive sends (boot-up, heartbeat, SDO, PDO, EMCY)."""
@@ -379,14 +458,24 @@ class CiA402Drive:
 
     # ------------------------------------------------------------------ time, dynamics, watchdogs
     def _advance(self, now_s: float) -> None:
-        try:
-            now = float(now_s)
-        except (TypeError, ValueError):
+        # A drive advanced to now_s that changed nothing there (state, NMT state, armed controlword, ramp)
+        # and has handled nothing since but SYNC-type RPDO data and heartbeats would come to the same
+        # verdicts again: every check below reads only what those would change. Most frames of a batch
+        # and the step() after it arrive at one now_s, so this skips the repeats exactly.
+        if now_s == self._settled_t:
             return
+        if now_s.__class__ is float:
+            now = now_s
+        else:
+            try:
+                now = float(now_s)
+            except (TypeError, ValueError):
+                return
         if not math.isfinite(now):
             return
         if self._t is None:
             self._t = now
+        state0, nmt0, armed0, ramp0 = self.state, self.nmt_state, self._cw_armed, self._ramp_vel is None
         if self._bootup_pending:
             self._bootup_pending = False
             self._send(0x700 + self.node_id, bytes([NMT_BOOTUP]))
@@ -400,9 +489,16 @@ class CiA402Drive:
         if self.state is DriveState.NOT_READY_TO_SWITCH_ON and self._boot_done_t is not None \
                 and now >= self._boot_done_t:
             self.state = DriveState.SWITCH_ON_DISABLED  # transition 1
-        self._watchdogs(now)
-        self._evaluate_controlword(now)
-        self._heartbeat_producer(now)
+        # Each of the three returns at once unless its flag is set: tested here, as this runs per frame.
+        if self._hb_armed or self._sync_seen:
+            self._watchdogs(now)
+        if self._cw_armed:
+            self._evaluate_controlword(now)
+        if self._e_hb_producer.value:
+            self._heartbeat_producer(now)
+        settled = self.state is state0 and self.nmt_state == nmt0 and self._cw_armed == armed0 \
+            and (self._ramp_vel is None) == ramp0
+        self._settled_t = now if settled else None
 
     def _integrate(self, dt: float) -> None:
         if self.state not in _TORQUE_STATES:
@@ -438,7 +534,7 @@ class CiA402Drive:
         if self.state is not DriveState.OPERATION_ENABLED:
             self._fe_since = None  # bit 13 stays latched through the fault until fault reset
             return
-        window = self.od[(0x6065, 0)].value
+        window = self._e_fe_window.value
         err = abs(self._ref - self.pos_counts)
         if window == 0xFFFFFFFF or err <= window:
             self._fe_since, self._fe_active = None, False
@@ -446,7 +542,7 @@ class CiA402Drive:
         t = self._t + dt
         if self._fe_since is None:
             self._fe_since = t
-        if t - self._fe_since >= self.od[(0x6066, 0)].value / 1000.0:
+        if t - self._fe_since >= self._e_fe_timeout.value / 1000.0:
             self._fe_active = True
             self._raise_fault(EMCY_FOLLOWING_ERROR, t)
 
@@ -466,13 +562,13 @@ class CiA402Drive:
         self._ramp_vel = self.vel_counts_s if self._ramp_decel > 0 else 0.0
 
     def _watchdogs(self, now: float) -> None:
-        hb = self.od[(0x1016, 1)].value
+        hb = self._e_hb_consumer.value
         hb_ms = hb & 0xFFFF
         if self._hb_armed and hb_ms and now - self._hb_last_t > hb_ms / 1000.0:
             self._hb_armed = False  # re-armed by the next heartbeat (CiA 301)
             self._emcy(EMCY_HEARTBEAT, 0x11, b"", now)
             self._abort_connection(now)
-        period_us = self.od[(0x1006, 0)].value
+        period_us = self._e_cycle_us.value
         if self._sync_seen and period_us and self.nmt_state == NMT_OPERATIONAL \
                 and now - self._last_sync_t > self.config.sync_timeout_factor * period_us * 1e-6:
             self._sync_seen = False
@@ -493,7 +589,7 @@ class CiA402Drive:
             self._cw_armed = False
 
     def _heartbeat_producer(self, now: float) -> None:
-        period_ms = self.od[(0x1017, 0)].value
+        period_ms = self._e_hb_producer.value
         if not period_ms:
             return
         if self._hb_next_t is None or now >= self._hb_next_t:
@@ -523,25 +619,30 @@ class CiA402Drive:
             self._ref = self.pos_counts
 
     def _evaluate_controlword(self, now: float) -> None:
-        if not self._cw_armed or self.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE,
-                                                DriveState.NOT_READY_TO_SWITCH_ON):
+        state = self.state
+        if not self._cw_armed or state in _NO_CW_STATES:
             return
-        cw = self.od[(0x6040, 0)].value
-        if self.state is DriveState.QUICK_STOP_ACTIVE and controlword_command(cw) == CW_ENABLE_OPERATION \
-                and self.od[(0x605A, 0)].value in (5, 6, 7, 8) and self._ramp_vel is None:
-            self._enter(DriveState.OPERATION_ENABLED)  # transition 16
-            return
-        if self.state is DriveState.QUICK_STOP_ACTIVE and self._ramp_vel is not None \
-                and controlword_command(cw) != 0:
-            return  # the ramp runs to its end unless voltage is disabled
-        self._enter(apply_commanded_transition(self.state, cw))
+        cw = self._e_cw.value
+        if state is DriveState.QUICK_STOP_ACTIVE:
+            if controlword_command(cw) == CW_ENABLE_OPERATION and self._e_qs_option.value in (5, 6, 7, 8) \
+                    and self._ramp_vel is None:
+                self._enter(DriveState.OPERATION_ENABLED)  # transition 16
+                return
+            if self._ramp_vel is not None and controlword_command(cw) != 0:
+                return  # the ramp runs to its end unless voltage is disabled
+        key = (state, cw)
+        new = _TRANSITION_MEMO.get(key)
+        if new is None:
+            new = _TRANSITION_MEMO[key] = apply_commanded_transition(state, cw)
+        if new is not state:
+            self._enter(new)
 
     def _on_controlword(self, cw: int, now: float) -> None:
         rising = bool(cw & CW_FAULT_RESET) and not self._last_cw & CW_FAULT_RESET
         if cw != self._last_cw:
             self._cw_armed = True
         self._last_cw = cw
-        self.od[(0x6040, 0)].value = cw
+        self._e_cw.value = cw
         if rising and self.state is DriveState.FAULT:
             if self._fault_injected and self._fault_persistent:
                 return
@@ -620,12 +721,9 @@ class CiA402Drive:
         self._last_sync_t = now
         self._sync_seen = True
         self._refresh_live()
-        for k in range(_N_PDO):  # TPDOs carry the values sampled at the SYNC
-            cob = self.od[(0x1800 + k, 1)].value
-            if cob & _PDO_INVALID:
-                continue
-            ttype = self.od[(0x1800 + k, 2)].value
-            data = self._pack(self._tpdo_layout[k])
+        for k, cob, ttype_entry, packer, entries in self._tpdo_active:  # TPDOs carry the values at the SYNC
+            ttype = ttype_entry.value
+            data = packer.pack(*[e.value for e in entries])
             if ttype == 0:
                 due = data != self._tpdo_last[k]
             else:
@@ -641,7 +739,7 @@ class CiA402Drive:
                 data = self._stale_tpdo.get(k, data) or data
             else:
                 self._tpdo_last[k] = data
-            self._send(cob & 0x7FF, data)
+            self._outbox.append((cob, data))
         for k in range(_N_PDO):  # then the synchronous RPDO data received since the last SYNC
             pending = self._rpdo_pending[k]
             if pending is not None:
@@ -662,33 +760,34 @@ class CiA402Drive:
     def _on_rpdo(self, k: int, payload: bytes, now: float) -> None:
         if self.nmt_state != NMT_OPERATIONAL:
             return
-        size = sum(_FMT_BITS[f] for _, _, f in self._rpdo_layout[k]) // 8
+        size = self._rpdo_struct[k].size
         if len(payload) != size:
             self.counters["rx_malformed"] += 1
             self._emcy(EMCY_PDO_LENGTH if len(payload) < size else EMCY_PDO_LENGTH_EXCEEDED, 0x11, b"", now)
             return
-        if self.od[(0x1400 + k, 2)].value <= 240:
+        if self._rpdo_ttype[k].value <= 240:
             self._rpdo_pending[k] = payload  # synchronous: actuated at the next SYNC
         else:
+            self._settled_t = None
             self._apply_rpdo(k, payload, now)
 
     def _apply_rpdo(self, k: int, payload: bytes, now: float) -> None:
-        off = 0
-        for index, sub, fmt in self._rpdo_layout[k]:
-            n = _FMT_BITS[fmt] // 8
-            (value,) = struct.unpack_from("<" + fmt, payload, off)
-            off += n
+        values = self._rpdo_struct[k].unpack_from(payload, 0)
+        for (index, sub, _), value in zip(self._rpdo_layout[k], values, strict=True):
             self._set_value(index, sub, value, now)
 
     def _set_value(self, index: int, sub: int, value: int, now: float) -> None:
         if index == 0x6040:
             self._on_controlword(value, now)
         elif index == 0x607A:
-            self.od[(0x607A, 0)].value = value
-            if self.state is DriveState.OPERATION_ENABLED and self.od[(0x6060, 0)].value == MODE_CSP:
+            self._e_target.value = value
+            if self.state is DriveState.OPERATION_ENABLED and self._e_mode.value == MODE_CSP:
                 self._ref = float(value)  # CSP: the new setpoint for the position loop
         else:
             self.od[(index, sub)].value = value
+            if 0x1000 <= index <= 0x1FFF:  # a communication object mapped into an RPDO
+                self._rebuild_pdo_tables()
+                self._settled_t = None
 
     # ------------------------------------------------------------------ SDO server
     def _on_sdo(self, payload: bytes, now: float) -> None:
@@ -775,7 +874,7 @@ class CiA402Drive:
             self._hb_next_t = None
         elif index == 0x1016:
             self._hb_armed = False  # monitoring starts at the first heartbeat received
-        elif 0x1600 <= index < 0x1600 + _N_PDO or 0x1A00 <= index < 0x1A00 + _N_PDO:
+        if 0x1000 <= index <= 0x1FFF:  # COB-IDs, transmission types, mappings, heartbeat consumer
             self._rebuild_pdo_tables()
         return 0
 
@@ -832,40 +931,120 @@ def _clip_i32(v: int) -> int:
     return max(-(2**31), min(2**31 - 1, v))
 
 
+def _round_i32(x: float) -> int:
+    """_clip_i32(round(x)) with one call (raises as round() does on inf and NaN)."""
+    v = round(x)
+    return v if -2147483648 <= v <= 2147483647 else _clip_i32(v)
+
+
 class DriveBus:
     """The emulated drives of one CAN bus: dispatches frames to every drive and collects their answers.
 
     Each drive also sees the frames the other drives send, as on a real bus. With a python-can `bus`,
     `poll(now_s)` reads the bus non-blockingly, steps the drives and sends their frames.
+
+    Routing: a frame goes through `CiA402Drive.on_frame` only for the drives that listen to its id
+    (`listens_to`, a table per COB-ID rebuilt when any drive changes its communication objects); for every
+    other drive on_frame would do nothing but advance its clock to the frame's time and count the frame
+    (rx_frames, plus rx_ignored outside the heartbeat range), and that is all the bus does for it. With
+    `_advance` returning at once when the drive is already settled at that time, the many frames of one
+    batch cost the other drives a comparison each. The outcome is that of handing every frame to every
+    drive (tests/test_drive_emulator.py checks it on random traffic).
     """
 
     def __init__(self, drives: Iterable[CiA402Drive] = (), bus=None):
         self.drives: dict[int, CiA402Drive] = {d.node_id: d for d in drives}
         self.bus = bus
         self.rx_ignored = 0
+        self._route: dict[int, tuple] = {}
+        self._route_key: tuple = ()
+        self._patterns: tuple[bytes, ...] = ()
+        self._patterns_key: tuple = ()
 
     @classmethod
     def with_nodes(cls, node_ids: Iterable[int], config: DriveConfig | None = None, bus=None) -> DriveBus:
         """A bus with one drive per node id, all with the same configuration."""
         return cls([CiA402Drive(n, config) for n in node_ids], bus=bus)
 
+    def _routes(self) -> dict[int, tuple]:
+        """COB-ID -> (listening drives, (drive, counters) of the others, heartbeat range); valid while no drive
+        changed what it listens to (the module's epoch) and the drives are the same objects."""
+        key = (_ROUTE_EPOCH[0], len(self.drives))
+        if key != self._route_key:
+            self._route = {}
+            self._route_key = key
+        return self._route
+
+    def _route_for(self, arb: int) -> tuple:
+        drives = tuple(self.drives.values())
+        listen = tuple(d for d in drives if d.listens_to(arb))
+        others = tuple((d, d.counters) for d in drives if d not in listen)
+        entry = (listen, others, 0x700 <= arb <= 0x77F)
+        self._route[arb] = entry
+        return entry
+
+    def note_arrivals(self, arbitration_ids, now_s: float) -> None:
+        """Before a backlog of frames (all handled at now_s) is delivered: every SYNC and heartbeat in it
+        feeds the drives' watchdogs first (`CiA402Drive.note_arrival`; ids of other frames are skipped)."""
+        syncs = {d._sync_cob for d in self.drives.values()}
+        for arb in set(arbitration_ids):
+            if arb in syncs or 0x700 <= arb <= 0x77F:
+                for d in self.drives.values():
+                    d.note_arrival(arb, now_s)
+
+    def watched_patterns(self) -> tuple[bytes, ...]:
+        """socketcand `< send ID ` prefixes of the frames note_arrivals acts on (SYNC COB-IDs, heartbeats)."""
+        key = (_ROUTE_EPOCH[0], len(self.drives))
+        if self._patterns_key != key:
+            syncs = sorted({d._sync_cob for d in self.drives.values()})
+            self._patterns = (*(b"< send %03X " % cob for cob in syncs), b"< send 7")
+            self._patterns_key = key
+        return self._patterns
+
     def on_frame(self, arbitration_id: int, data, now_s: float, is_extended: bool = False) -> None:
         """Deliver one frame seen on the bus to every drive. Never raises."""
         if is_extended:
             self.rx_ignored += 1  # CANopen uses 11-bit identifiers only
             return
-        for d in self.drives.values():
+        if data.__class__ is bytearray:  # python-can's Message.data; each drive would copy it anyway
+            data = bytes(data)
+        if data.__class__ is not bytes or arbitration_id.__class__ is not int or not 0 <= arbitration_id <= 0x7FF \
+                or len(data) > 8:
+            for d in self.drives.values():  # odd input: each drive's own checks and counters
+                d.on_frame(arbitration_id, data, now_s)
+            return
+        route = self._routes().get(arbitration_id) or self._route_for(arbitration_id)
+        listen, others, heartbeat = route
+        for d in listen:
             d.on_frame(arbitration_id, data, now_s)
+        for d, c in others:
+            if d._settled_t != now_s:
+                d._advance(now_s)
+            c["rx_frames"] += 1
+            if not heartbeat:
+                c["rx_ignored"] += 1
 
     def step(self, now_s: float) -> list[Frame]:
         """Step every drive; returns all frames sent, after letting the other drives see them."""
         out: list[Frame] = []
-        for d in self.drives.values():
+        drives = self.drives
+        for d in drives.values():
             frames = d.step(now_s)
+            if not frames:
+                continue
             for arb, data in frames:
-                for other in self.drives.values():
+                route = self._routes().get(arb) or self._route_for(arb)
+                listen, others, heartbeat = route
+                for other in listen:
                     if other is not d:
                         other.on_frame(arb, data, now_s)
+                for other, c in others:
+                    if other is not d:
+                        if other._settled_t != now_s:
+                            other._advance(now_s)
+                        c["rx_frames"] += 1
+                        if not heartbeat:
+                            c["rx_ignored"] += 1
             out.extend(frames)
         return out
 

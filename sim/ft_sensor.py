@@ -334,7 +334,7 @@ class FtSensorEmulator:
     def _unbiased_now(self, tick: int) -> np.ndarray:
         """The current (filtered) wrench, i.e. what a tare subtracts."""
         if self._filter_y is not None:
-            return self._filter_y.copy()
+            return np.array(self._filter_y, dtype=float)  # a copy (the state may be a tuple)
         force, torque = self.source(tick * _TICK_S)
         return np.array([*force[:3], *torque[:3]], dtype=float)
 
@@ -362,19 +362,27 @@ class FtSensorEmulator:
 
     def _emit_record(self, tick: int) -> None:
         force, torque = self.source(tick * _TICK_S)
-        raw = np.array([*force[:3], *torque[:3]], dtype=float)
         corner_hz = FILTER_CORNER_HZ[self.filter_code]
-        if self._filter_y is None or corner_hz is None:
-            y = raw
+        if corner_hz is None and not self.bias_on:
+            # No filter, no tare (the simulated cell's case): the raw wrench as Python floats, kept as the
+            # filter state (a 6-tuple, read back as an array where one is needed); same IEEE products.
+            self._filter_y = y = (*force[:3], *torque[:3])
+            self._filter_tick = tick
+            counts = wrench_to_counts(y[:3], y[3:], self.counts_per_n, self.counts_per_nm)
         else:
-            # Exact first-order low-pass step for the elapsed time (internal rate may be divided).
-            dt_s = max(tick - self._filter_tick, 1) * _TICK_S
-            alpha = 1.0 - math.exp(-2.0 * math.pi * corner_hz * dt_s)
-            y = self._filter_y + alpha * (raw - self._filter_y)
-        self._filter_y = y
-        self._filter_tick = tick
-        out = y - self._bias if self.bias_on else y
-        counts = wrench_to_counts(out[:3], out[3:], self.counts_per_n, self.counts_per_nm)
+            raw = np.array([*force[:3], *torque[:3]], dtype=float)
+            if self._filter_y is None or corner_hz is None:
+                y = raw
+            else:
+                # Exact first-order low-pass step for the elapsed time (internal rate may be divided).
+                prev = np.asarray(self._filter_y, dtype=float)
+                dt_s = max(tick - self._filter_tick, 1) * _TICK_S
+                alpha = 1.0 - math.exp(-2.0 * math.pi * corner_hz * dt_s)
+                y = prev + alpha * (raw - prev)
+            self._filter_y = y
+            self._filter_tick = tick
+            out = y - self._bias if self.bias_on else y
+            counts = wrench_to_counts(out[:3], out[3:], self.counts_per_n, self.counts_per_nm)
         status_fault = self._faults.get("status")
         status = status_fault["value"] if status_fault else 0
         record = encode_record(self._seq, tick, status, counts)
@@ -386,6 +394,10 @@ class FtSensorEmulator:
         self._deliver(record)
 
     def _deliver(self, record: bytes) -> None:
+        if not self._faults:  # the usual case: one datagram, as _send_record would send it
+            if self._send(record):
+                self._counters["records_sent"] += 1
+            return
         if "silence" in self._faults:
             self._counters["records_silenced"] += 1
             return

@@ -5,13 +5,17 @@ Speaks the ASCII protocol of linux-can/socketcand (doc/protocol.md) the way pyth
 `< rawmode >` -> `< ok >`, `< send ID LEN B0 B1 .. >` in, `< frame ID SECS.USECS HEXDATA >` out (id as
 %03X / %08X, data as contiguous %02X like socketcand's state_raw.c, so a frame without data ends in two
 spaces before `>`). Non-blocking sockets and one selector, pumped by `poll(now_s)` from the host loop:
-no threads. Clients on one channel see each other's frames but not their own (CAN_RAW default). TCP
-only: the UDP discovery beacon is never sent, so nothing leaves the loopback address.
+no threads. The cyclic path is kept lean: a read's elements are walked in place and `< send >` is split as
+bytes; the SYNCs and heartbeats of a read feed the drives' watchdogs before its frames are handled; with
+`poll(step_all=False)` only the buses that got frames are stepped, so their answers leave at once.
+Clients on one channel see each other's frames but not their own (CAN_RAW default). TCP only: the UDP
+discovery beacon is never sent, so nothing leaves the loopback address.
 """
 
 from __future__ import annotations
 
 import argparse
+import binascii
 import selectors
 import signal
 import socket
@@ -24,6 +28,7 @@ from weldctl.sim.drive import DriveBus, DriveConfig
 MAX_COMMAND_CHARS = 200  # socketcand's own limit for one `< ... >` element is similar
 MAX_OUTBUF_BYTES = 1 << 20  # a client this far behind is dropped
 RAW_HOLDOFF_S = 0.05  # frames to a new raw client wait until it has read `< ok >` (see _Client.gate_open)
+_ID11 = tuple(b"%03X" % i for i in range(0x800))  # the %03X text of every standard identifier
 
 
 class _Client:
@@ -51,18 +56,20 @@ def format_frame(arbitration_id: int, data: bytes, timestamp_s: float, is_extend
     usecs = int(round((timestamp_s - secs) * 1e6))
     if usecs >= 1_000_000:
         secs, usecs = secs + 1, usecs - 1_000_000
-    ident = f"{arbitration_id & 0x1FFFFFFF:08X}" if is_extended else f"{arbitration_id & 0x7FF:03X}"
-    return f"< frame {ident} {secs}.{usecs:06d} {bytes(data).hex().upper()} >".encode("ascii")
+    ident = b"%08X" % (arbitration_id & 0x1FFFFFFF) if is_extended else _ID11[arbitration_id & 0x7FF]
+    # bytes %-formatting and binascii: the same text as the f-string would give, without str round trips.
+    return b"< frame %s %d.%06d %s >" % (ident, secs, usecs, binascii.hexlify(data).upper())
 
 
-def parse_send(tokens: list[str]) -> tuple[int, bytes, bool] | None:
-    """Decode the tokens of `< send ID LEN B.. >`; None if malformed (length and byte count must agree)."""
+def parse_send(tokens: list[str] | list[bytes]) -> tuple[int, bytes, bool] | None:
+    """Decode the tokens of `< send ID LEN B.. >` (str, or bytes as the server splits them); None if
+    malformed (length and byte count must agree)."""
     if len(tokens) < 3:
         return None
     try:
         ident = int(tokens[1], 16)
         length = int(tokens[2], 16)
-        data = bytes(int(b, 16) for b in tokens[3:])
+        data = bytes([int(b, 16) for b in tokens[3:]])
     except ValueError:
         return None
     is_ext = len(tokens[1]) == 8
@@ -89,20 +96,28 @@ class SocketcandServer:
         self._sel.register(self._listener, selectors.EVENT_READ, None)
         self.port = self._listener.getsockname()[1]
         self._clients: list[_Client] = []
+        self._fed: set[str] = set()  # channels that received frames since the last poll() stepped them
         self.counters = {"clients": 0, "frames_in": 0, "frames_out": 0, "malformed": 0, "dropped_clients": 0}
         self._closed = False
 
-    def poll(self, now_s: float, timeout_s: float = 0.0) -> None:
+    def poll(self, now_s: float, timeout_s: float = 0.0, step_all: bool = True) -> None:
         """Accept, read and parse clients, feed and step the drive buses, write frames out. Never raises
-        on client input."""
+        on client input.
+
+        step_all False steps only the buses that received frames in this call (answers such as TPDOs
+        go out at once); the host then steps every bus on its own schedule with a step_all call, which
+        is what runs the drives' timers (heartbeats, watchdogs, ramps)."""
+        fed = self._fed
         for key, _ in self._sel.select(timeout_s):
             if key.data is None:
                 self._accept()
             else:
                 self._read(key.data, now_s)
         for name, drive_bus in self.channels.items():
-            for arb, data in drive_bus.step(now_s):
-                self._broadcast(name, arb, data, False, None, now_s)
+            if step_all or name in fed:
+                for arb, data in drive_bus.step(now_s):
+                    self._broadcast(name, arb, data, False, None, now_s)
+        fed.clear()
         wall_now = time.monotonic()
         for c in list(self._clients):
             if c.held and c.gate_open(wall_now):
@@ -145,31 +160,73 @@ class SocketcandServer:
         if not chunk:
             self._drop(c)
             return
-        c.inbuf += chunk
+        buf = c.inbuf
+        buf += chunk
         if c.raw:
             c.spoke_raw = True
+        # Walk the elements by position and drop the consumed prefix once (not once per element); the
+        # outcome per element is the same as taking them off the front one by one.
+        pos = 0
+        n = len(buf)
+        if c.channel is not None:
+            self._note_arrivals(c, buf, now_s)
         while True:
-            start = c.inbuf.find(b"<")
+            start = buf.find(b"<", pos)
             if start < 0:
-                if c.inbuf:
+                if pos < n:
                     self.counters["malformed"] += 1
-                c.inbuf.clear()
+                buf.clear()
                 return
-            end = c.inbuf.find(b">", start)
+            end = buf.find(b">", start)
             if end < 0:
-                if len(c.inbuf) - start > MAX_COMMAND_CHARS:
+                if n - start > MAX_COMMAND_CHARS:
                     self.counters["malformed"] += 1
-                    c.inbuf.clear()
-                elif start:
-                    del c.inbuf[:start]
+                    buf.clear()
+                else:
+                    del buf[:start]
                 return
-            element = bytes(c.inbuf[start + 1:end])
-            del c.inbuf[:end + 1]
+            element = bytes(buf[start + 1:end])
+            pos = end + 1
             self._command(c, element, now_s)
             if c not in self._clients:
                 return
+            if pos >= n:
+                buf.clear()
+                return
+
+    def _note_arrivals(self, c: _Client, buf: bytearray, now_s: float) -> None:
+        """SYNCs and heartbeats among this read's `< send ... >` elements feed the drives' watchdogs
+        before any frame of it is handled: after a stall the backlog is handled at one late now_s, and
+        its first frames would otherwise run the watchdogs before the SYNC behind them is seen."""
+        drive_bus = self.channels[c.channel]
+        ids = []
+        for pattern in drive_bus.watched_patterns():  # `< send 080 `, `< send 7`: C-speed scans, no parsing
+            pos = buf.find(pattern)
+            while pos >= 0:
+                head = buf[pos + 7:pos + 11]
+                if head[3:4] == b" ":  # a standard identifier, %03X
+                    try:
+                        ids.append(int(head[:3], 16))
+                    except ValueError:
+                        pass
+                pos = buf.find(pattern, pos + 7)
+        if ids:
+            drive_bus.note_arrivals(ids, now_s)
 
     def _command(self, c: _Client, element: bytes, now_s: float) -> None:
+        if c.channel is not None and element[:6] == b" send ":
+            # The cyclic case: split the bytes, no decode. A token that parses here is plain ASCII hex, so
+            # str.split() (which also splits at \x1c-\x1f) would give the same tokens; anything that does
+            # not parse goes the general way below and gets the same verdict as before.
+            tokens = element.split()
+            parsed = parse_send(tokens) if tokens[0] == b"send" else None
+            if parsed is not None:
+                arb, data, is_ext = parsed
+                self.counters["frames_in"] += 1
+                self.channels[c.channel].on_frame(arb, data, now_s, is_ext)
+                self._fed.add(c.channel)
+                self._broadcast(c.channel, arb, data, is_ext, c, now_s)
+                return
         try:
             tokens = element.decode("ascii").split()
         except UnicodeDecodeError:
@@ -205,6 +262,7 @@ class SocketcandServer:
             arb, data, is_ext = parsed
             self.counters["frames_in"] += 1
             self.channels[c.channel].on_frame(arb, data, now_s, is_ext)
+            self._fed.add(c.channel)
             self._broadcast(c.channel, arb, data, is_ext, c, now_s)
         else:
             self.counters["malformed"] += 1
@@ -213,12 +271,12 @@ class SocketcandServer:
     def _broadcast(self, channel: str, arb: int, data: bytes, is_ext: bool, sender: _Client | None,
                    now_s: float) -> None:
         elem = None
-        wall_now = time.monotonic()
         for c in self._clients:
             if c is sender or c.channel != channel or not c.raw:
                 continue
             if elem is None:
                 elem = format_frame(arb, data, self.wall_clock(), is_ext)
+                wall_now = time.monotonic()
             if c.gate_open(wall_now):
                 c.outbuf += elem
             else:

@@ -318,3 +318,133 @@ def test_fuzz_drive_frames_never_raise(frames, operational):
     r.d.on_frame("x", b"", r.t)
     counted = sum(r.d.counters[k] for k in ("rx_frames", "rx_ignored", "rx_malformed"))
     assert counted >= len(frames)
+
+
+class _FullDeliveryBus:
+    """Reference for DriveBus: every frame through every drive's on_frame, in order (no routing table)."""
+
+    def __init__(self, drives):
+        self.drives = {d.node_id: d for d in drives}
+
+    def on_frame(self, arb, data, now):
+        for d in self.drives.values():
+            d.on_frame(arb, data, now)
+
+    def step(self, now):
+        out = []
+        for d in self.drives.values():
+            frames = d.step(now)
+            for arb, data in frames:
+                for other in self.drives.values():
+                    if other is not d:
+                        other.on_frame(arb, data, now)
+            out.extend(frames)
+        return out
+
+
+def _bus_snapshot(bus):
+    return [(n, d.state, d.nmt_state, d.statusword, d.pos_counts, d.vel_counts_s, d.target_counts,
+             dict(d.counters), list(d.emcy_log)) for n, d in bus.drives.items()]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(min_value=0, max_value=2**31 - 1), bandwidth=st.sampled_from([0.0, 30.0]))
+def test_drive_bus_routing_matches_full_delivery(seed, bandwidth):
+    """Routed delivery (each frame only to the drives that listen to its id) gives the same frames, states,
+    positions and counters as handing every frame to every drive, over seeded random traffic that walks
+    the state machine, remaps a COB-ID, injects faults and frame loss and stalls the host; each batch of
+    frames is followed by step() at its time, as every host of DriveBus does."""
+    import random
+
+    rng = random.Random(seed)
+    cfg = dict(servo_bandwidth_hz=bandwidth, following_error_window_counts=20000, seed=seed % 1000)
+    routed = DriveBus([CiA402Drive(n, DriveConfig(**cfg)) for n in (1, 2, 3)])
+    full = _FullDeliveryBus([CiA402Drive(n, DriveConfig(**cfg)) for n in (1, 2, 3)])
+
+    def sdo(nid, index, sub, fmt, value):
+        n = struct.calcsize("<" + fmt)
+        return 0x600 + nid, bytes([0x23 | (4 - n) << 2, index & 0xFF, index >> 8, sub]) \
+            + struct.pack("<" + fmt, value).ljust(4, b"\0")
+
+    t = 0.0
+    setup = []
+    for nid in (1, 2, 3):
+        setup += [sdo(nid, 0x6060, 0, "b", 8), sdo(nid, 0x1006, 0, "I", 5000), sdo(nid, 0x1017, 0, "H", 10),
+                  sdo(nid, 0x1016, 1, "I", (0x7F << 16) | 30)]
+    setup += [sdo(2, 0x1016, 1, "I", (3 << 16) | 40), (0x000, bytes([0x01, 0]))]
+    batches = [setup]
+    for k in range(150):
+        cw = rng.choice([0x06, 0x07, 0x0F, 0x0F, 0x0F, 0x0F, 0x02, 0x00, 0x80])
+        batch = [(0x200 + n, struct.pack("<Hi", cw, rng.randint(-3000, 3000))) for n in (1, 2, 3)]
+        batch.append((0x080, b""))
+        if k % 2 == 0:
+            batch.append((0x77F, b"\x05"))
+        r = rng.random()
+        if r < 0.05:
+            batch.append((0x183, b"\x01\x02"))  # another node's TPDO id from outside
+        elif r < 0.08:
+            batch.append((0x202, b"\x01"))  # a short RPDO
+        elif r < 0.10:
+            batch.append((0x000, bytes([rng.choice([0x01, 0x02, 0x80, 0x82]), rng.choice([0, 1, 2, 3])])))
+        elif r < 0.12:  # move RPDO1 of node 3 to another COB-ID (invalid first, as CiA 301 requires)
+            batch += [sdo(3, 0x1400, 1, "I", 0x80000203), sdo(3, 0x1400, 1, "I", 0x80000333 & 0x7FF)]
+        rng.shuffle(batch) if rng.random() < 0.1 else None
+        batches.append(batch)
+    for k, batch in enumerate(batches):
+        t += 0.005 if k % 37 else 0.2  # now and then a stall beyond every watchdog
+        if k == 60:
+            for b in (routed, full):
+                b.drives[2].set_frame_loss(0.3)
+                b.drives[1].inject_fault(0x2310, False, t)
+        if k == 90:
+            for b in (routed, full):
+                b.drives[2].set_frame_loss(0.0)
+        for arb, data in batch:
+            routed.on_frame(arb, data, t)
+            full.on_frame(arb, data, t)
+        assert routed.step(t) == full.step(t)
+        for j in (1, 2, 3):
+            assert routed.step(t + 0.001 * j) == full.step(t + 0.001 * j)
+        for n in (1, 2, 3):
+            for b in (routed, full):
+                d = b.drives[n]
+                d.pos_counts += 7.0 * (n - 2)  # the host writes positions between steps (sim-cell's plant)
+    assert _bus_snapshot(routed) == _bus_snapshot(full)
+
+
+def test_drive_bus_routes_by_current_cob_ids():
+    bus = DriveBus.with_nodes((1, 2))
+    bus.step(0.0)
+    d = bus.drives[1]
+    assert d.listens_to(0x201) and not d.listens_to(0x202) and not d.listens_to(0x181)
+    assert d.od_write(0x1400, 1, 0x80000201) == 0 and not d.listens_to(0x201)
+    assert d.od_write(0x1400, 1, 0x301) == 0 and d.listens_to(0x301)
+    d.od_write(0x6060, 0, 8)
+    bus.on_frame(0x000, bytes([0x01, 1]), 0.001)
+    bus.on_frame(0x301, struct.pack("<Hi", 0x06, 0), 0.001)
+    bus.on_frame(0x080, b"", 0.001)
+    bus.step(0.001)
+    assert d.od_read(0x6040) == 0x06  # the RPDO on its new COB-ID reached the drive through the table
+    ignored = bus.drives[2].counters["rx_ignored"]
+    bus.on_frame(0x301, struct.pack("<Hi", 0x06, 0), 0.002)
+    assert bus.drives[2].counters["rx_ignored"] == ignored + 1  # counted by the drive that does not listen
+
+
+def test_backlog_note_keeps_sync_watchdog_quiet_after_a_host_stall():
+    """A host loop that stalled hands the queued [RPDO, SYNC] over at one late time: noting the batch's SYNC
+    first (note_arrivals) keeps the SYNC watchdog quiet; without it the RPDO ahead of it trips the watchdog."""
+    outcomes = []
+    for note in (True, False):
+        r = enabled_rig()  # SYNC watchdog at 3 x 5 ms after the rig's cycles
+        r.d.od_write(0x1006, 0, 5000)
+        r.cycle(0x0F, 0)
+        t = r.t + 0.050  # 50 ms without a poll: beyond the 15 ms SYNC timeout
+        bus = DriveBus([r.d])
+        if note:
+            bus.note_arrivals([0x201, 0x080], t)
+        bus.on_frame(0x201, struct.pack("<Hi", 0x0F, 0), t)
+        bus.on_frame(0x080, b"", t)
+        bus.step(t)
+        outcomes.append((r.d.state, 0x8100 in [c for _, c in r.d.emcy_log]))
+    assert outcomes[0] == (S.OPERATION_ENABLED, False)
+    assert outcomes[1][1] and outcomes[1][0] is not S.OPERATION_ENABLED

@@ -417,3 +417,45 @@ def test_random_datagrams_to_emulator_are_counted():
             assert not e.streaming
         finally:
             c.close()
+
+
+def test_records_match_the_array_quantiser_with_and_without_filter():
+    """Unfiltered, untared records (the emulator's tuple path) carry exactly the counts of the array path
+    (wrench_to_counts of a float64 array), saturation included; switching the filter on mid-stream starts
+    the low-pass from the last raw sample, as the array state did."""
+    from weldctl.drivers.optoforce import FILTER_CORNER_HZ, wrench_to_counts
+
+    rng = random.Random(7)
+    values = {}
+
+    def source(t_s):
+        k = round(t_s * 1000)
+        if k not in values:
+            scale = rng.choice([1.0, 1e3, 1e6])  # 1e6 N saturates the int32 counts
+            values[k] = (tuple(rng.uniform(-1, 1) * scale for _ in range(3)),
+                         tuple(rng.uniform(-1, 1) * scale for _ in range(3)))
+        return values[k]
+
+    e = FtSensorEmulator(source, epoch_s=0.0)
+    c = Client(e)
+    try:
+        c.send(CMD_START)
+        e.poll(0.0)
+        for k in range(1, 40):
+            e.poll(k / 1000)
+        c.send(CMD_FILTER, 3)
+        for k in range(40, 60):
+            e.poll(k / 1000)
+        recs = c.records()
+    finally:
+        c.close()
+        e.close()
+    assert len(recs) == 60
+    prev = None
+    alpha = 1.0 - math.exp(-2.0 * math.pi * FILTER_CORNER_HZ[3] * 1e-3)
+    for rec in recs:
+        tick = rec[1]
+        raw = np.array([*values[tick][0], *values[tick][1]], dtype=float)
+        y = raw if tick < 40 else prev + alpha * (raw - prev)
+        assert list(rec[3:]) == wrench_to_counts(y[:3], y[3:], e.counts_per_n, e.counts_per_nm), tick
+        prev = y

@@ -49,7 +49,7 @@ def test_held_move_keeps_the_grasp_where_a_joint_move_breaks_it(planned):  # noq
     assert max(held_relation(kin, q)[2] for q in Qj) > 0.005  # interpolating joints tears the chain apart
 
 
-def approach_forces(planned, force_joint_move=False):
+def approach_forces(planned, force_joint_move=False):  # noqa: F811
     from weldctl.runtime.daemon import Daemon
     from weldctl.sim.calibration import simulate_calibration
     from weldctl.sim.inproc import PlantForceSensor, PlantServoGroup

@@ -522,3 +522,29 @@ def test_fuzz_ingest_long(datagrams):
 def test_struct_layout_matches_protocol_doc():
     assert struct.calcsize(">III6i") == 36
     assert struct.calcsize(">HHI") == 8
+
+
+def test_wrench_to_counts_matches_elementwise_saturation_on_seeded_cases():
+    """The inlined quantiser equals rounding then int32 saturation per element (NaN -> 0), for lists,
+    tuples and float64 arrays, with values at and beyond the limits."""
+    import math
+    import random
+
+    from weldctl.drivers.optoforce import wrench_to_counts
+
+    def reference(x):
+        if math.isnan(x):
+            return 0
+        return max(-(2**31), min(2**31 - 1, round(x))) if math.isfinite(x) else (2**31 - 1 if x > 0 else -(2**31))
+
+    rng = random.Random(11)
+    specials = [math.nan, math.inf, -math.inf, 2.5e-4, -2.5e-4, 214748.3647, -214748.3648, 1e300, -0.0]
+    for _ in range(3000):
+        f = [rng.choice(specials) if rng.random() < 0.2 else rng.uniform(-1, 1) * rng.choice([1, 1e3, 1e6])
+             for _ in range(3)]
+        t = [rng.choice(specials) if rng.random() < 0.2 else rng.uniform(-1, 1) * rng.choice([1, 1e3, 1e6])
+             for _ in range(3)]
+        want = [reference(v * 1e4) for v in f] + [reference(v * 1e5) for v in t]
+        for fa, ta in ((f, t), (tuple(f), tuple(t)), (np.array(f), np.array(t))):
+            got = wrench_to_counts(fa, ta, 1e4, 1e5)
+            assert got == want and all(type(c) is int for c in got)

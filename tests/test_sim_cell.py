@@ -224,3 +224,49 @@ def test_sigterm_exits_zero_and_releases_the_ports(sim):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", port))
     assert not sim["control"].exists()
+
+
+def test_bench_enables_every_group_in_one_exchange():
+    """bench io's enable_groups keeps syncing every group each period until ALL are enabled (one group
+    enabled after the other would leave the first ones without SYNC); a group that never gets there is
+    named in the error."""
+    from weldctl.bench.io import enable_groups
+
+    class FakeGroup:
+        def __init__(self, name, cycles_to_enable):
+            self.name, self.left, self.syncs, self.reads = name, cycles_to_enable, 0, 0
+
+        def read(self):
+            self.reads += 1
+
+        def enable_step(self):
+            self.left -= 1
+            return self.left < 0
+
+        def sync(self):
+            self.syncs += 1
+
+        def stuck_description(self):
+            return f"{self.name} stuck" if self.left >= 0 else ""
+
+    groups = [FakeGroup("a", 1), FakeGroup("b", 5), FakeGroup("c", 3)]
+    enable_groups(groups, 0.0005)
+    assert [g.syncs for g in groups] == [5, 5, 5]  # a and c kept their SYNC while b was still walking
+    slow = [FakeGroup("a", 0), FakeGroup("never", 10**9)]
+    with pytest.raises(WeldctlError, match="never stuck"):
+        enable_groups(slow, 0.001, timeout_s=0.02)
+    assert "a stuck" not in "; ".join(g.stuck_description() for g in slow)
+
+
+def test_bench_reads_process_cpu_time():
+    import os
+
+    from weldctl.bench.io import _proc_cpu_s
+
+    t0 = _proc_cpu_s(os.getpid())
+    x = 0
+    for i in range(300_000):
+        x += i * i
+    t1 = _proc_cpu_s(os.getpid())
+    assert t0 is not None and t1 is not None and t1 >= t0 >= 0.0
+    assert _proc_cpu_s(2**30) is None  # no such process

@@ -2,6 +2,8 @@
 in ANOTHER process (`python -m weldctl.sim.socketcand`): python-can's client, canopen's BaseNode402, and
 weldctl's own CanopenServoGroup."""
 
+import re
+import select
 import socket
 import struct
 import subprocess
@@ -14,7 +16,8 @@ import pytest
 
 from weldctl.drivers.base import AxisCommand
 from weldctl.drivers.canopen import CanopenServoGroup
-from weldctl.sim.socketcand import format_frame, parse_nodes, parse_send
+from weldctl.sim.drive import DriveBus
+from weldctl.sim.socketcand import SocketcandServer, format_frame, parse_nodes, parse_send
 
 
 def test_format_and_parse_match_socketcand():
@@ -223,5 +226,87 @@ def test_own_master_end_to_end_over_socketcand(server):
         assert np.allclose(fb.pos_fb_rad, v * 0.005 * 49, atol=2e-3)
         assert (fb.state == 4).all() and fb.emcy_count.sum() == 0
         assert g.counters["rx_malformed"] == 0 and g.counters["tx_errors"] == 0
+        assert g.fileno() >= 0 and select.select([g.fileno()], [], [], 0.0) is not None
     finally:
         g.close()
+    assert g.fileno() == -1
+
+
+def _raw_client(server, channel):
+    s = socket.create_connection(("127.0.0.1", server.port))
+    s.setblocking(False)
+    got = b""
+    for text in (b"", f"< open {channel} >".encode(), b"< rawmode >"):
+        if text:
+            s.sendall(text)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and not got.endswith(b">"):
+            server.poll(time.monotonic(), 0.001)
+            try:
+                got += s.recv(4096)
+            except BlockingIOError:
+                pass
+        got = b""
+    return s
+
+
+def _exchange(server, sock, chunks, settle_s=0.08):
+    out = b""
+    for chunk in chunks:
+        sock.sendall(chunk)
+        end = time.monotonic() + 0.01
+        while time.monotonic() < end:
+            server.poll(time.monotonic(), 0.001)
+    end = time.monotonic() + settle_s  # past the raw-mode hold-off, so held frames flow too
+    while time.monotonic() < end:
+        server.poll(time.monotonic(), 0.001)
+        try:
+            out += sock.recv(65536)
+        except BlockingIOError:
+            pass
+    return re.sub(rb"frame ([0-9A-F]+) [0-9]+\.[0-9]+ ", rb"frame \1 T ", out)
+
+
+def test_elements_in_one_segment_or_one_per_segment_give_the_same_answers():
+    """The server walks a read's elements by position: a cycle's worth of well-formed and malformed elements
+    in ONE segment gets the same answers and counters as the same elements one per segment."""
+    elements = [b"< send 000 2 1 0 >", b"< send 601 8 40 41 60 0 0 0 0 0 >", b"junk", b"< send 601 9 1 >",
+                b"< send >", b"< \xff\xfe >", b"< bogus >", b"< echo >", b"< send 201 6 6 0 0 0 0 0 >",
+                b"< send 080 0  >", b"< send 1FFFFFFF 1 1 >", b"< send 1c 1 1 >", b"<send 080 0 >",
+                b"< send 602 8 40 0 20 0 0 0 0 0 >"]
+    answers, counters = [], []
+    for chunks in ([b"".join(elements)], elements):
+        server = SocketcandServer({"can0": DriveBus.with_nodes((1, 2))}, port=0)
+        try:
+            sock = _raw_client(server, "can0")
+            answers.append(_exchange(server, sock, chunks))
+            counters.append(dict(server.counters))
+            sock.close()
+        finally:
+            server.close()
+    # Drive answers leave at the step after a read, command replies at once: compare them as multisets.
+    assert sorted(re.findall(rb"<[^>]*>", answers[0])) == sorted(re.findall(rb"<[^>]*>", answers[1]))
+    assert counters[0] == counters[1]
+    assert b"< frame 581 T 4B416000" in answers[0]  # the SDO upload of 0x6041 (2 bytes) was answered
+    assert counters[0]["frames_in"] == 8 and counters[0]["malformed"] == 4
+
+
+def test_poll_without_step_all_steps_only_the_buses_that_got_frames():
+    buses = {"can0": DriveBus.with_nodes((1,)), "can1": DriveBus.with_nodes((1,))}
+    server = SocketcandServer(buses, port=0)
+    try:
+        sock = _raw_client(server, "can0")
+        t0 = time.monotonic()
+        server.poll(t0, 0.0)  # both stepped
+        assert buses["can0"].drives[1]._t == buses["can1"].drives[1]._t == t0
+        sock.sendall(b"< send 000 2 1 0 >")
+        select.select([sock], [], [], 0.05)
+        time.sleep(0.01)
+        server.poll(t0 + 0.5, 0.01, step_all=False)
+        assert buses["can0"].drives[1]._t == t0 + 0.5 and buses["can0"].drives[1].nmt_state == 0x05
+        assert buses["can1"].drives[1]._t == t0  # no frames: not stepped, its timers wait for the host's tick
+        server.poll(t0 + 0.6, 0.0)
+        assert buses["can1"].drives[1]._t == t0 + 0.6
+        sock.close()
+    finally:
+        server.close()

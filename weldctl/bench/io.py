@@ -6,6 +6,9 @@ Each cycle, on a fixed-period schedule: read both sensors, write all 18 axes (ho
 read until every axis reported a TPDO answering this SYNC. `io_us` is that whole round trip; `send_us` the
 part up to and including sync() (what the daemon's cycle itself spends; it would read the answers at the
 start of the next cycle). A cycle whose answers did not all arrive within WAIT_MAX_S counts as incomplete.
+The wait for the answers is a select() on the three bus sockets (`--wait select`, the default: the round
+trip is then measured to the wake-up, not rounded up to a polling step) or the older sleep-and-poll
+(`--wait sleep`). The sim-cell's own CPU use over the timed cycles comes from /proc/<pid>/stat.
 """
 
 from __future__ import annotations
@@ -81,9 +84,9 @@ def stop_sim_cell(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     return proc.returncode
 
 
-def open_drivers(cell_path: str | Path, tcp_tune: bool = False):
-    """The real drivers of the cell file: (cell, sensors, groups, injected buses), all opened and the groups
-    enabled. Blocks.
+def open_drivers(cell_path: str | Path, tcp_tune: bool = False, enable: bool = True):
+    """The real drivers of the cell file: (cell, sensors, groups, injected buses), all opened and (enable)
+    the groups enabled together (`enable_groups`). Blocks.
 
     tcp_tune: build each socketcand bus with python-can's tcp_tune (TCP_NODELAY + TCP_QUICKACK) and inject
     it; otherwise CanopenServoGroup opens its own bus as the daemon does."""
@@ -112,12 +115,36 @@ def open_drivers(cell_path: str | Path, tcp_tune: bool = False):
             s.open()
         for g in groups:
             g.open()
-        for g in groups:
-            g.enable()
+        if enable:
+            enable_groups(groups, cell.scheduler.period_s)
     except BaseException:
         close_drivers(sensors, groups, buses)
         raise
     return cell, sensors, groups, buses
+
+
+def enable_groups(groups, period_s: float, timeout_s: float = 3.0) -> None:
+    """Walk every group to OPERATION ENABLED in one cyclic exchange, as the daemon does (`enable_step` per
+    group, then every group's sync() each period). Enabling one group after the other would leave the
+    first ones without SYNC and heartbeat meanwhile: their drives' watchdogs (SYNC 40 ms, heartbeat
+    30 ms in the simulated cell) would quick-stop them before the timed cycles begin. Blocks; raises
+    WeldctlError naming the drives still not enabled after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    next_t = time.monotonic()
+    while True:
+        done = True
+        for g in groups:
+            g.read()
+            done = g.enable_step() and done
+        if done:
+            return
+        for g in groups:
+            g.sync()
+        if time.monotonic() > deadline:
+            raise WeldctlError(f"enable timed out after {timeout_s:g} s: "
+                               + "; ".join(d for d in (g.stuck_description() for g in groups) if d))
+        next_t += period_s
+        time.sleep(max(0.0, next_t - time.monotonic()))
 
 
 def close_drivers(sensors, groups, buses=()) -> None:
@@ -130,8 +157,24 @@ def close_drivers(sensors, groups, buses=()) -> None:
         s.close()
 
 
-def time_io(cell, sensors, groups, cycles: int) -> dict:
-    """Run `cycles` I/O cycles on the cell's period; return figures in µs and counts."""
+def _proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a process in seconds from /proc/<pid>/stat (Linux); None where unavailable."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=None) -> dict:
+    """Run `cycles` I/O cycles on the cell's period; return figures in µs and counts.
+
+    wait: "select" waits for the answers in select() on the groups' sockets, "sleep" polls every
+    POLL_SLEEP_S (also the fallback when a group has no socket). gc_budget: a GcBudget already warmed up
+    (its full collection done) by the caller; without one, one is made and warmed up here, and that full
+    collection (tens of ms with numpy and pinocchio loaded) must not fall between enabling the drives and
+    the first cycle, or their SYNC watchdog stops them."""
     from weldctl.drivers.base import AxisCommand
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.scheduler import GcBudget, Scheduler
@@ -150,8 +193,12 @@ def time_io(cell, sensors, groups, cycles: int) -> dict:
     no_sample = [0, 0]
     pc = time.perf_counter_ns
     wait_ns = int(WAIT_MAX_S * 1e9)
-    gcb = GcBudget()
-    gcb.warm_up_done()  # as the daemon does: no automatic full collection inside a cycle
+    fds = [g.fileno() if hasattr(g, "fileno") else -1 for g in groups]
+    use_select = wait == "select" and all(fd >= 0 for fd in fds)
+    gcb = gc_budget
+    if gcb is None:
+        gcb = GcBudget()
+        gcb.warm_up_done()  # as the daemon does: no automatic full collection inside a cycle
     sched.start()
     try:
         for k in range(cycles):
@@ -168,25 +215,29 @@ def time_io(cell, sensors, groups, cycles: int) -> dict:
                 g.sync()
             t1 = pc()
             fresh = False
-            while pc() - t0 < wait_ns:
+            while True:
                 fresh = True
                 for g in groups:
                     if (g.read().age_cycles != 0).any():
                         fresh = False
-                if fresh:
+                t2 = pc()
+                if fresh or t2 - t0 >= wait_ns:
                     break
-                time.sleep(POLL_SLEEP_S)
-            t2 = pc()
+                if use_select:
+                    select.select(fds, (), (), (wait_ns - (t2 - t0)) * 1e-9)
+                else:
+                    time.sleep(POLL_SLEEP_S)
             if not fresh:
                 incomplete += 1
             send_ns[k] = t1 - t0
             io_ns[k] = t2 - t0
     finally:
-        gcb.restore()
+        if gc_budget is None:
+            gcb.restore()
         clock.close()
     io_us, send_us = io_ns / 1e3, send_ns / 1e3
     return {
-        "cycles": cycles, "period_s": cell.scheduler.period_s,
+        "cycles": cycles, "period_s": cell.scheduler.period_s, "wait": "select" if use_select else "sleep",
         "io_us_p50": float(np.percentile(io_us, 50)), "io_us_p99": float(np.percentile(io_us, 99)),
         "io_us_max": float(io_us.max()),
         "send_us_p50": float(np.percentile(send_us, 50)), "send_us_p99": float(np.percentile(send_us, 99)),
@@ -197,19 +248,30 @@ def time_io(cell, sensors, groups, cycles: int) -> dict:
     }
 
 
-def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL) -> dict:
+def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL, wait: str = "select") -> dict:
     """Start sim-cell, open the drivers, time the cycles, stop everything; the figures plus sim-cell's own."""
     from weldctl.runtime.ipc import IpcClient
+    from weldctl.runtime.scheduler import GcBudget
 
     workdir = Path(tempfile.mkdtemp(prefix="weldctl-bench-io-"))
     proc = None
     try:
         proc, path, _, _ = start_sim_cell(config, workdir, ("--status-every", "0"))
-        cell, sensors, groups, buses = open_drivers(path, tcp_tune=tcp_tune)
+        cell, sensors, groups, buses = open_drivers(path, tcp_tune=tcp_tune, enable=False)
         try:
             with IpcClient(workdir / "sim-cell.sock") as ctl:
                 before = ctl.call("status")
-                result = time_io(cell, sensors, groups, cycles)
+                gcb = GcBudget()
+                gcb.warm_up_done()  # the full collection before enabling: see time_io
+                try:
+                    # Enabled last, right before the timed cycles: nothing then keeps SYNC away long
+                    # enough for the drives' watchdogs to stop them.
+                    enable_groups(groups, cell.scheduler.period_s)
+                    cpu0, wall0 = _proc_cpu_s(proc.pid), time.monotonic()
+                    result = time_io(cell, sensors, groups, cycles, wait=wait, gc_budget=gcb)
+                    cpu1, wall1 = _proc_cpu_s(proc.pid), time.monotonic()
+                finally:
+                    gcb.restore()
                 after = ctl.call("status")
         finally:
             close_drivers(sensors, groups, buses)
@@ -220,6 +282,8 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
             "ticks_during_bench": after["ticks"] - before["ticks"],
             "max_chunk_ticks": after["max_chunk_ticks"],
             "cpu_fraction_overall": after["cpu_fraction"],
+            "cpu_fraction_bench": (cpu1 - cpu0) / (wall1 - wall0) if cpu0 is not None and cpu1 is not None
+            else None,
             "wall_s": wall,
             "drive_states_after": _state_counts(after),
             "tick_work_max_ms": after["tick_work_max_s"] * 1e3, "tick_work_mean_ms": after["tick_work_mean_s"] * 1e3,
@@ -238,6 +302,10 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
     return result
 
 
+def _percent(fraction: float | None) -> str:
+    return "?" if fraction is None else f"{100 * fraction:.0f}%"
+
+
 def _state_counts(status: dict) -> dict[str, int]:
     out: dict[str, int] = {}
     for bus in status["buses"].values():
@@ -252,6 +320,8 @@ def register(subparsers) -> None:
     parser.add_argument("--config", default=str(DEFAULT_CELL), help="cell TOML to copy (default: %(default)s)")
     parser.add_argument("--tcp-tune", action="store_true",
                         help="socketcand buses with TCP_NODELAY/TCP_QUICKACK on the client side")
+    parser.add_argument("--wait", choices=("select", "sleep"), default="select",
+                        help="wait for the TPDOs in select() on the bus sockets, or sleep-and-poll (default select)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -261,13 +331,14 @@ def run(args) -> int:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     if args.cycles < 1:
         raise WeldctlError(f"--cycles = {args.cycles} must be at least 1")
-    r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config)
+    r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config, wait=args.wait)
     if args.json:
         print(json.dumps(r))
         return 0
     sc = r["sim_cell"]
     print(f"bench io: {r['cycles']} cycles of {r['period_s'] * 1e3:g} ms, 2 F/T sensors + 18 axes on 3 socketcand "
-          f"buses (tcp_tune {r['tcp_tune']}), {r['machine']['cpus']} CPUs, load {r['machine']['loadavg'][0]:.2f}")
+          f"buses (tcp_tune {r['tcp_tune']}, wait {r['wait']}), {r['machine']['cpus']} CPUs, "
+          f"load {r['machine']['loadavg'][0]:.2f}")
     print(f"  round trip us (read sensors, write 18, sync, all 18 TPDOs back): p50 {r['io_us_p50']:.0f}  "
           f"p99 {r['io_us_p99']:.0f}  max {r['io_us_max']:.0f}   (issue 5 asks p99 <= 500)")
     print(f"  send part us (read sensors, write 18, sync): p50 {r['send_us_p50']:.0f}  "
@@ -275,8 +346,9 @@ def run(args) -> int:
     print(f"  incomplete cycles {r['incomplete_cycles']}, sensor reads without a new sample "
           f"{r['sensor_reads_without_sample']}, scheduler overruns {r['scheduler_overruns']}")
     print(f"  sim-cell: lag {sc['lag_ms']:.2f} ms, fell behind {sc['fell_behind_during_bench']} times in "
-          f"{sc['ticks_during_bench']} ticks, CPU {100 * sc['cpu_fraction_overall']:.0f}% of one core, "
-          f"exit {r['exit_code']}")
+          f"{sc['ticks_during_bench']} ticks, CPU {100 * sc['cpu_fraction_overall']:.0f}% of one core overall, "
+          f"{_percent(sc['cpu_fraction_bench'])} during the cycles, exit {r['exit_code']}")
     print(f"  sim-cell tick work: mean {sc['tick_work_mean_ms']:.2f} ms, max {sc['tick_work_max_ms']:.2f} ms")
-    print(f"  drives after the run: {sc['drive_states_after']}, EMCY frames during it {sc['emcy_during_bench']}")
+    print(f"  drives enabled at the end of the timed cycles {r['drives_enabled']}/18; after the run: "
+          f"{sc['drive_states_after']}, EMCY frames during it {sc['emcy_during_bench']}")
     return 0

@@ -27,6 +27,9 @@ def register(subparsers) -> None:
     parser.add_argument("--inject", action="append", default=[], metavar="KIND[:TARGET]@T_S",
                         help="inject a fault T_S seconds after the cell is up, e.g. silence:ft2@3 or fault:welder@5 "
                              "(repeatable; kinds as `weldctl sim-inject`)")
+    parser.add_argument("--released", action="store_true",
+                        help="start with both grippers open, the pipes in their fixture (F/T calibration); the "
+                             "control commands `grasp` and `release` switch later")
     parser.set_defaults(func=run)
 
 
@@ -64,6 +67,8 @@ def run(args) -> int:
         scenario = load_scenario(args.scenario, args.config)
         cell = build_sim_cell(scenario, args.plan, control_path=args.control,
                               disturbance_at_s=args.disturbance_at)
+        if getattr(args, "released", False):
+            cell.plant.set_grasped(False)
         for w in apply_realtime(timer_slack_ns=1):
             print(f"sim-cell: warning: {w}", file=sys.stderr)
         try:
