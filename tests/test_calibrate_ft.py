@@ -197,3 +197,48 @@ def test_calibration_file_round_trip_and_errors(tmp_path, cell, kin):
         cal.load_calibration(path)
     with pytest.raises(ConfigError, match="list of two maps"):
         cal.models_from_plain({"sensors": [1]}, "gravity")
+
+
+def test_daemon_calibrates_the_released_plant_and_loads_the_fit(cell):
+    """The whole flow in lockstep: drives enabled, grippers open, the daemon's cycle runs the poses; the fit
+    recovers the simulated gripper (mass 1 %, centre 1 mm) and the sensor bias; `gravity` loads it."""
+    from test_daemon_lockstep import Cell as Rig
+
+    from weldctl.planning.plan import Planner
+    from weldctl.scenario import load_scenario
+
+    scenario = load_scenario("paper")
+    planner = Planner(scenario.cell)
+    rig = Rig(scenario, planner, planner.plan(optimise=False))
+    d, plant = rig.daemon, rig.plant
+    plant.set_grasped(False)
+    d.command("enable")
+    rig.run(until="enabled")
+    with pytest.raises(WeldctlError, match="calibration: no calibration run"):
+        d.command("calibration")
+    P = cal.wrist_poses(planner.kin, d.q_cmd, 10)
+    d.command("calibrate", {"poses": P.tolist()})
+    assert d.state == "calibrating"
+    with pytest.raises(WeldctlError, match="approach refused in state calibrating"):
+        d.command("approach")
+    n = rig.run(until="enabled", limit=20000)
+    assert d.fault is None
+    np.testing.assert_allclose(d.q_cmd, P[0], atol=1e-12)  # back where it started
+    models = cal.fit(d.command("calibration"))
+    p = scenario.cell.plant
+    for i, m in enumerate(models):
+        s = scenario.cell.sensor_for(scenario.cell.robots[i].name)
+        assert abs(m.mass_kg - p.gripper_mass_kg) / p.gripper_mass_kg < 0.01
+        assert np.linalg.norm(m.com_s - np.array(p.gripper_com_m)) < 1e-3
+        assert np.allclose(m.F0, s.bias_n, atol=0.05) and np.allclose(m.T0, s.bias_nm, atol=5e-3)
+    d.command("gravity", {"sensors": [cal.model_to_plain(m) for m in models]})
+    assert d.ctrl.gravity[0] is d.gravity[0] and d.gravity[0].mass_kg == models[0].mass_kg
+    print(f"calibration run: {n} cycles ({n * d.period_s:.1f} s), mass {models[0].mass_kg:.4f} / "
+          f"{models[1].mass_kg:.4f} kg, residual {models[0].residual_force_n_rms:.4f} N")
+    # Held, the same run cannot pass: the wrists twist the closed chain, the sensors see the workpiece, and
+    # the daemon stops the move (the load check) before anything is crushed.
+    plant.set_grasped(True)
+    d.command("calibrate", {"poses": P.tolist()})
+    rig.run(until="fault", limit=20000)
+    assert d.fault.source.startswith("sensor") and "during the wrist calibration" in d.fault.message
+    assert max(f for _, _, f, _ in rig.log[-400:]) < scenario.cell.safety.max_internal_force_n

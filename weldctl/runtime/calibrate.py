@@ -43,6 +43,10 @@ AVERAGE_S = 0.3       # readings averaged per pose
 MAX_RESIDUAL_N = 0.3
 MAX_RESIDUAL_NM = 0.03
 MIN_MASS_KG = 0.05
+# The daemon stops a calibration whose sensor force magnitude changes by more than this from the start: a
+# hanging gripper's does not change as the wrist turns, beyond twice a bias (~1 N here) and its acceleration
+# (0.8 kg at ~5 m/s^2); a held workpiece reaches it after ~1.5 mm of wrist motion at 1e4 N/m.
+MAX_LOAD_CHANGE_N = 15.0
 
 
 def gravity_in_sensor(R_s_w: np.ndarray) -> np.ndarray:
@@ -177,6 +181,7 @@ class CalibrationRun:
         self.move_i = 0
         self.wait = 0
         self.q_cmd = self.q_start.copy()
+        self.f_ref_n = np.full(2, np.nan)  # each sensor's force magnitude at the start (the load check's reference)
 
     @property
     def done(self) -> bool:
@@ -187,6 +192,9 @@ class CalibrationRun:
 
     def step(self, q_fb_rad: np.ndarray, ft: np.ndarray, ft_fresh: np.ndarray) -> np.ndarray:
         """One cycle: the command to send. ft (2, 6) force-on-sensor readings, ft_fresh (2,) accepted this cycle."""
+        for i in range(2):
+            if ft_fresh[i] and self.f_ref_n[i] != self.f_ref_n[i]:
+                self.f_ref_n[i] = np.sqrt(ft[i, 0] ** 2 + ft[i, 1] ** 2 + ft[i, 2] ** 2)
         if self.phase in (MOVE, RETURN):
             if self.move is None:
                 goal = self.poses[self.pose] if self.phase == MOVE else self.q_start

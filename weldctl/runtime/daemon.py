@@ -518,6 +518,9 @@ class Daemon:
         if state != "enabling":
             checks.append(safety.check_following(lim, self.q_sent, self.q_fb, cyc))
         checks.append(safety.check_overrun(mon, lim, overran, cyc))
+        if state == "calibrating":
+            checks.append(safety.check_calibration_load(lim, self.ft, self.ft_fresh, self.cal.f_ref_n,
+                                                        calibrate.MAX_LOAD_CHANGE_N, cyc))
         if self.dio is not None:
             checks.append(safety.check_collision(lim, self.inputs_mask, cyc))
         if state == "welding":

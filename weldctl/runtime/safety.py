@@ -14,6 +14,7 @@ latches the first trip (`Fault`) and chooses the reaction from `Trip.category` a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -481,6 +482,25 @@ def check_torch(lim: Limits, torch_error_m: float, cycle: int) -> Trip | None:
 
 
 # ---------------------------------------------------------------------------- timing and inputs
+def check_calibration_load(lim: Limits, ft: np.ndarray, ft_fresh: np.ndarray, f_ref_n: np.ndarray,
+                           max_change_n: float, cycle: int) -> Trip | None:
+    """While the wrists are calibrated only the grippers hang on the sensors, and a hanging load's force
+    magnitude does not change as the wrist turns (only the bias, a few newtons, and the gripper's own
+    acceleration add to it). A change from the magnitude at the start beyond max_change_n, or any force above
+    the external limit, means the workpiece is still held (the wrists twist the closed chain) or a gripper hit
+    something: caught within millimetres of wrist motion, while the move is still slow. RT-safe."""
+    for i in range(len(ft_fresh)):
+        if ft_fresh[i]:
+            f = math.sqrt(ft[i, 0] * ft[i, 0] + ft[i, 1] * ft[i, 1] + ft[i, 2] * ft[i, 2])
+            change = abs(f - f_ref_n[i]) if f_ref_n[i] == f_ref_n[i] else 0.0  # NaN: no reference yet
+            if f > lim.max_external_force_n or change > max_change_n:
+                return Trip(f"sensor {i + 1}", f"sensor {i + 1} reads {f:.1f} N during the wrist calibration, "
+                            f"{change:.1f} N from {f_ref_n[i]:.1f} N at the start (limit {max_change_n:g} N, "
+                            f"absolute {lim.max_external_force_n:g} N): workpiece still held, or a collision, "
+                            f"at cycle {cycle}", change, max_change_n, cycle)
+    return None
+
+
 def check_overrun(ms: MonitorState, lim: Limits, overran: bool, cycle: int) -> Trip | None:
     """overrun_run_limit overruns in a row, or more than overrun_fraction_limit of the last second. RT-safe."""
     ring = ms.overrun_ring
