@@ -6,7 +6,7 @@ from test_daemon_lockstep import Cell, planned  # noqa: F401  (fixture)
 from weldctl.errors import WeldctlError
 from weldctl.runtime.daemon import ACCEPTS
 
-COMMANDS = ("enable", "disable", "approach", "weld", "stop", "reset")
+COMMANDS = ("enable", "disable", "approach", "calibrate", "gravity", "weld", "stop", "reset")
 
 
 def drive_to(c, state):
@@ -15,6 +15,7 @@ def drive_to(c, state):
         "disabled": [],
         "enabling": [("enable", None)],
         "enabled": [("enable", "enabled")],
+        "calibrating": [("enable", "enabled"), ("calibrate", None)],
         "moving": [("enable", "enabled"), ("approach", None)],
         "ready": [("enable", "enabled"), ("approach", "ready")],
         "engaging": [("enable", "enabled"), ("approach", "ready"), ("weld", None)],
@@ -23,7 +24,12 @@ def drive_to(c, state):
         "fault": [("enable", "enabled"), ("approach", "ready"), ("weld", "welding"), ("stop", "fault")],
     }[state]
     for cmd, until in path:
-        d.command(cmd)
+        if cmd == "calibrate":
+            from weldctl.runtime.calibrate import wrist_poses
+
+            d.command(cmd, {"poses": wrist_poses(d.kin, d.q_cmd, 8).tolist()})
+        else:
+            d.command(cmd)
         if until:
             c.run(until=until)
     if state == "welding":
@@ -31,7 +37,8 @@ def drive_to(c, state):
     assert d.state == state
 
 
-@pytest.mark.parametrize("state", ["disabled", "enabling", "enabled", "moving", "ready", "engaging", "welding",
+@pytest.mark.parametrize("state", ["disabled", "enabling", "enabled", "calibrating", "moving", "ready", "engaging",
+                                   "welding",
                                    "stopping", "fault"])
 def test_refused_commands_in_every_state(planned, state):  # noqa: F811
     c = Cell(*planned)
