@@ -126,3 +126,24 @@ def test_held_move_refuses_a_goal_on_another_branch(planned, bad):  # noqa: F811
     v, a, j = limits(cell, "vel_max_rad_s"), limits(cell, "acc_max_rad_s2"), limits(cell, "jerk_max_rad_s3")
     with pytest.raises(PlanningError, match="another IK branch or whole turn"):
         held_move(kin, q0, q_goal, v, a, j, 0.005)
+
+
+def test_sampled_move_equals_the_tabulated_move_and_survives_aliasing():
+    """SampledMove (ruckig planned once, read per cycle) gives joint_move's samples; four at a time are safe."""
+    from weldctl.planning.moves import SampledMove
+
+    rng = np.random.default_rng(11)
+    for _ in range(25):
+        q0 = rng.uniform(-1, 1, 18)
+        q1 = q0 + rng.uniform(-1.5, 1.5, 18)
+        v, a, j = rng.uniform(1, 5, 18), rng.uniform(5, 20, 18), rng.uniform(50, 200, 18)
+        A = joint_move(q0, q1, v, a, j, 0.005)
+        B = SampledMove(q0, q1, v, a, j, 0.005)
+        assert len(B) == len(A)
+        np.testing.assert_allclose(np.array([B[k].copy() for k in range(len(B))]), A, atol=1e-12)
+        np.testing.assert_array_equal(B[-1], q1)
+        k = int(rng.integers(0, len(B) - 1))
+        d = np.subtract(B[k + 1], B[k])  # two live samples from the ring
+        np.testing.assert_allclose(d, A[k + 1] - A[k], atol=1e-12)
+    with pytest.raises(IndexError):
+        B[len(B)]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from ruckig import InputParameter, OutputParameter, Result, Ruckig
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, Trajectory
 from scipy.spatial.transform import Rotation
 
 from weldctl.errors import PlanningError
@@ -45,6 +45,55 @@ def joint_move(q_start: np.ndarray, q_goal: np.ndarray, vel_max: np.ndarray, acc
     Q = _run(otg, inp, n)
     Q[-1] = q_goal
     return Q
+
+
+class SampledMove:
+    """A rest-to-rest ruckig move read at the controller period, for the real-time cycle.
+
+    ruckig computes the whole time-synchronised trajectory in C++ once (~10-60 us for 18 axes); `move[k]` is
+    then the position at k periods (one `at_time`, ~1 us), so starting a move costs no cycle. Tabulating it in
+    Python as `joint_move` does takes ~1 ms per move, enough to overrun a 5 ms cycle on a busy machine.
+    Indexing returns one of a ring of preallocated buffers, so up to four samples can be used at once (e.g.
+    `np.subtract(move[k1], move[k0], out=...)`) without allocation; copy a sample to keep it longer.
+    """
+
+    RING = 4
+
+    def __init__(self, q_start, q_goal, vel_max, acc_max, jerk_max, period_s: float, min_duration_s: float = 0.0):
+        n = len(q_start)
+        inp = InputParameter(n)
+        inp.current_position, inp.target_position = list(map(float, q_start)), list(map(float, q_goal))
+        inp.current_velocity = inp.current_acceleration = [0.0] * n
+        inp.target_velocity = inp.target_acceleration = [0.0] * n
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = list(vel_max), list(acc_max), list(jerk_max)
+        if min_duration_s > 0.0:
+            inp.minimum_duration = float(min_duration_s)
+        self.trajectory = Trajectory(n)
+        result = Ruckig(n).calculate(inp, self.trajectory)
+        if result not in (Result.Working, Result.Finished):
+            raise PlanningError(f"ruckig refused the move: {result}")
+        self.period_s = float(period_s)
+        self.duration_s = float(self.trajectory.duration)
+        self.n = int(np.ceil(self.duration_s / self.period_s - 1e-9)) + 1
+        self.q_goal = np.array(q_goal, dtype=float)
+        self._ring = np.zeros((self.RING, n))
+        self._next = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if k < 0:
+            k += self.n
+        if not 0 <= k < self.n:
+            raise IndexError(f"move sample {k} of {self.n}")
+        out = self._ring[self._next]
+        self._next = (self._next + 1) % self.RING
+        if k == self.n - 1:
+            out[:] = self.q_goal  # exactly the goal, as `joint_move`'s last row
+        else:
+            out[:] = self.trajectory.at_time(k * self.period_s)[0]
+        return out
 
 
 def pose_to_vec(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:

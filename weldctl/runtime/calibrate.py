@@ -6,8 +6,8 @@ Three parts, split by where they may run:
   direction of gravity in the sensor frame (what makes the least-squares problem of `gravity.identify`
   well conditioned; rotations about the vertical alone are rank deficient).
 - `CalibrationRun` (in the daemon's 5 ms cycle): one synchronised, jerk-limited 18-axis move per pose (ruckig,
-  computed when the segment starts, ~1 ms), a settle time, then the sensors averaged at rest; finally the move
-  back to where it started. Pure state machine over preallocated sums.
+  planned when the segment starts, ~0.1 ms, read sample by sample), a settle time, then the sensors averaged
+  at rest; finally the move back to where it started. Pure state machine over preallocated sums.
 - `fit` (offline, in the CLI): `gravity.identify` per sensor on the averaged readings, with the residuals and
   condition number checked against limits so a poor fit is refused rather than written.
 """
@@ -21,7 +21,7 @@ import numpy as np
 
 from weldctl.control.gravity import MAX_CONDITION, GravityCalibrationError, GravityModel, identify
 from weldctl.errors import ConfigError, WeldctlError
-from weldctl.planning.moves import joint_move
+from weldctl.planning.moves import SampledMove
 
 POSES_MIN, POSES_MAX = 8, 12
 # Wrist offsets from the current configuration (joints 4, 5, 6): a quarter turn of the forearm roll, 60 deg of
@@ -198,7 +198,8 @@ class CalibrationRun:
         if self.phase in (MOVE, RETURN):
             if self.move is None:
                 goal = self.poses[self.pose] if self.phase == MOVE else self.q_start
-                self.move = joint_move(self.q_cmd.copy(), goal, self.vel, self.acc, self.jerk, self.period_s)
+                # ruckig plans the move in C++ (~0.1 ms) and it is read sample by sample: no cycle overruns.
+                self.move = SampledMove(self.q_cmd, goal, self.vel, self.acc, self.jerk, self.period_s)
                 self.move_i = 0
             self.move_i = min(self.move_i + 1, len(self.move) - 1)
             self.q_cmd[:] = self.move[self.move_i]

@@ -22,7 +22,7 @@ from weldctl.drivers.base import AxisCommand
 from weldctl.drivers.cia402 import DriveState
 from weldctl.errors import DriverError, PlanningError, WeldctlError
 from weldctl.planning.chain import CellKinematics
-from weldctl.planning.moves import held_move, is_held, joint_move
+from weldctl.planning.moves import SampledMove, held_move, is_held
 from weldctl.planning.plan import Plan
 from weldctl.runtime import calibrate, safety
 from weldctl.runtime.safety import Limits, MonitorState, Trip
@@ -203,8 +203,8 @@ class Daemon:
                     self.move = held_move(self.kin, self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max,
                                           self.jerk_max, self.period_s)
                 else:
-                    self.move = joint_move(self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max, self.jerk_max,
-                                           self.period_s)
+                    self.move = SampledMove(self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max, self.jerk_max,
+                                            self.period_s)
             except PlanningError as exc:
                 raise WeldctlError(f"approach refused: {exc}") from None
             self.move_i = 0
