@@ -29,11 +29,15 @@ def make_servo_group(cell, robot):
     bus = next(b for b in cell.buses if b.name == robot.drive.bus)
     cls = _load(SERVO_BACKENDS, bus.transport, "servo")
     if bus.transport == "canopen":
-        return cls(bus.channel, bus.interface, robot.drive.node_ids, robot.drive.counts_per_rad,
-                   period_s=cell.scheduler.period_s, bitrate=bus.bitrate, host=bus.host, port=bus.port,
-                   axis_names=[f"{robot.name}.j{j + 1}" for j in range(len(robot.drive.node_ids))],
-                   load_limit=bus.max_load_fraction)
-    return cls(bus.channel, robot.drive.node_ids, robot.drive.counts_per_rad, period_s=cell.scheduler.period_s)
+        group = cls(bus.channel, bus.interface, robot.drive.node_ids, robot.drive.counts_per_rad,
+                    period_s=cell.scheduler.period_s, bitrate=bus.bitrate, host=bus.host, port=bus.port,
+                    axis_names=[f"{robot.name}.j{j + 1}" for j in range(len(robot.drive.node_ids))],
+                    load_limit=bus.max_load_fraction)
+    else:
+        group = cls(bus.channel, robot.drive.node_ids, robot.drive.counts_per_rad, period_s=cell.scheduler.period_s)
+    # The bus's command-to-feedback latency, for the following-error monitor (in-process groups: 1 cycle).
+    group.feedback_delay_cycles = bus.feedback_delay_cycles
+    return group
 
 
 def make_sensor(cell, sensor):

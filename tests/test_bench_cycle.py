@@ -16,7 +16,9 @@ from hypothesis import strategies as st
 
 from weldctl.cli import main
 from weldctl.drivers.canopen import make_socketcand_bus, socketcand_send_element
+from weldctl.runtime.scheduler import realtime_state
 from weldctl.runtime.stats import STAGES
+from weldctl.scenario import load_scenario
 from weldctl.sim.socketcand import format_frame
 
 KEYS = ("compute_us_p50", "compute_us_p99", "compute_us_p999", "compute_us_max", "lateness_us_p50",
@@ -25,6 +27,7 @@ KEYS = ("compute_us_p50", "compute_us_p99", "compute_us_p999", "compute_us_max",
 
 def test_bench_cycle_json_has_the_issue_keys_and_ordered_non_negative_figures(capsys):
     gc_was_enabled = gc.isenabled()
+    rt_before = realtime_state()
     assert main(["bench", "cycle", "--json", "--cycles", "20", "--latency-seconds", "0.05"]) == 0
     r = json.loads(capsys.readouterr().out)
     for key in KEYS:
@@ -42,6 +45,21 @@ def test_bench_cycle_json_has_the_issue_keys_and_ordered_non_negative_figures(ca
     for stage in ("estimate", "update", "solve", "interpolate"):
         assert r["stages"][stage] > 0.0, stage
     assert r["latency"]["cycles"] == 10  # 0.05 s of 5 ms cycles
+    # What was in effect is reported with the figure, from the cell's scheduler section.
+    lat = r["latency"]
+    cell_sched = load_scenario("paper").cell.scheduler
+    assert lat["busy_wait_s"] == cell_sched.busy_wait_s
+    assert lat["realtime"]["policy"] == r["realtime"]["policy"]
+    assert lat["realtime"]["policy"] in ("SCHED_OTHER", "SCHED_FIFO")
+    if lat["realtime"]["policy"] == "SCHED_OTHER":  # (the kernel reports 0 slack for RT threads)
+        assert lat["timer_slack_ns"] == cell_sched.timer_slack_ns
+    for key in ("steal_ms", "run_delay_ms", "involuntary_ctxt_switches", "wake_p99_us", "late_cycles"):
+        assert key in lat, key
+    assert 0 <= lat["late_cycles_run_delay"] <= lat["late_cycles"] <= lat["cycles"]
+    # ... and the process's own real-time settings are put back afterwards.
+    rt_after = realtime_state()
+    assert {k: rt_after[k] for k in ("policy", "priority", "cpus")} == {
+        k: rt_before[k] for k in ("policy", "priority", "cpus")}
     assert r["machine"]["cpus"] >= 1 and len(r["machine"]["loadavg"]) == 3
     # The collector is handed back as found.
     assert gc.isenabled() == gc_was_enabled and gc.get_freeze_count() == 0

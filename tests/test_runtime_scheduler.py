@@ -1,14 +1,26 @@
 """Fixed-period scheduler on a virtual clock, cycle statistics against numpy, and the GC budget."""
 
 import gc
+import os
+import threading
 
 import numpy as np
 import pytest
 
-from weldctl.bench.latency import latency_test
+from weldctl.bench.latency import attribute_late_cycles, latency_test, median_rows
 from weldctl.errors import WeldctlError
-from weldctl.runtime.clock import MonotonicClock, VirtualClock
-from weldctl.runtime.scheduler import GcBudget, Scheduler, apply_realtime
+from weldctl.runtime.clock import SLEEPERS, MonotonicClock, VirtualClock
+from weldctl.runtime.scheduler import (
+    GcBudget,
+    Scheduler,
+    _status_fields,
+    apply_realtime,
+    counters_delta,
+    read_stat_steal_ticks,
+    read_timer_slack_ns,
+    realtime_state,
+    restore_realtime,
+)
 from weldctl.runtime.stats import SOLVE, STAGES, WRITE, CycleStats, Histogram
 
 MS = 1_000_000
@@ -78,15 +90,70 @@ def test_rejects_bad_periods():
         Scheduler(0.0, VirtualClock())
     with pytest.raises(WeldctlError, match="busy_wait_s = 0.01"):
         Scheduler(0.005, VirtualClock(), busy_wait_s=0.01)
+    with pytest.raises(WeldctlError, match="timer_slack_ns = -1"):
+        Scheduler(0.005, VirtualClock(), timer_slack_ns=-1)
 
 
 def test_from_config(cell):
     sched = Scheduler.from_config(cell.scheduler, VirtualClock())
     assert sched.period_s == pytest.approx(cell.scheduler.period_s)
     assert sched.busy_wait_ns == round(cell.scheduler.busy_wait_s * 1e9)
+    assert sched.timer_slack_ns == cell.scheduler.timer_slack_ns
 
 
-@pytest.mark.parametrize("sleeper", ["timerfd", "sleep"])
+def test_start_sets_the_timer_slack_of_its_own_thread_on_a_real_clock_only():
+    main_slack = read_timer_slack_ns()
+    virtual = Scheduler(0.005, VirtualClock(), timer_slack_ns=7)
+    virtual.start()
+    assert virtual.timer_slack_ns_in_effect == -1 and read_timer_slack_ns() == main_slack
+    if os.sched_getscheduler(0) != os.SCHED_OTHER or main_slack < 0:
+        pytest.skip("the kernel reports no settable slack for this thread (RT policy or no /proc)")
+    seen = {}
+
+    def body():  # slack is per thread: set it in a fresh one and leave this thread's alone
+        clock = MonotonicClock()
+        try:
+            sched = Scheduler(0.005, clock, timer_slack_ns=7)
+            sched.start()
+            seen["in_effect"], seen["read"] = sched.timer_slack_ns_in_effect, read_timer_slack_ns()
+            seen["stats"] = sched.stats["timer_slack_ns"]
+        finally:
+            clock.close()
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join()
+    assert seen == {"in_effect": 7, "read": 7, "stats": 7}
+    assert read_timer_slack_ns() == main_slack
+
+
+class WakeReportingClock(VirtualClock):
+    """A virtual clock that reports scripted kernel wake-up lateness (-1: the call did not sleep)."""
+
+    def __init__(self, wakes_ns):
+        super().__init__(0)
+        self._wakes = iter(wakes_ns)
+        self.last_wake_late_ns = -1
+
+    def sleep_until_ns(self, deadline_ns, spin_ns=0):
+        super().sleep_until_ns(deadline_ns, spin_ns)
+        self.last_wake_late_ns = next(self._wakes)
+
+
+def test_wake_lateness_is_recorded_only_for_calls_that_slept():
+    wakes = [120_000, -1, 80_000, 310_000, -1]
+    sched = Scheduler(0.005, WakeReportingClock(wakes), busy_wait_s=0.0003)
+    sched.start()
+    for _ in wakes:
+        assert sched.wait_next() == 0  # the virtual clock lands on the deadline whatever the wake report
+    w = sched.stats["wake_lateness"]
+    assert w["count"] == 3 and w["max_us"] == 310.0
+    assert sched.stats["lateness"]["count"] == 5
+    sched.reset_stats()
+    assert sched.stats["wake_lateness"]["count"] == 0
+
+
+@pytest.mark.parametrize("sleeper", SLEEPERS)
 def test_monotonic_clock_never_wakes_early(sleeper):
     clock = MonotonicClock(sleeper)
     try:
@@ -95,8 +162,10 @@ def test_monotonic_clock_never_wakes_early(sleeper):
             deadline = t0 + 2 * MS
             clock.sleep_until_ns(deadline, spin_ns)
             assert clock.now_ns() >= deadline
+            assert clock.last_wake_late_ns >= 0  # it slept, so the wake-up was measured
         past = clock.now_ns() - MS
         clock.sleep_until_ns(past)  # a deadline already gone returns at once
+        assert clock.last_wake_late_ns == -1
     finally:
         clock.close()
 
@@ -104,6 +173,61 @@ def test_monotonic_clock_never_wakes_early(sleeper):
 def test_latency_test_on_a_virtual_clock_is_exact():
     r = latency_test(1.0, 0.005, 0.0002, VirtualClock())
     assert r["cycles"] == 200 and r["overruns"] == 0 and r["lateness_max_us"] == 0.0
+    assert r["late_cycles"] == r["late_cycles_run_delay"] == 0 and r["realtime"] is None
+    assert r["timer_slack_ns"] == -1 and r["busy_wait_s"] == pytest.approx(0.0002)
+    for key in ("steal_ms", "run_delay_ms", "involuntary_ctxt_switches", "voluntary_ctxt_switches", "cpu_percent",
+                "wake_p99_us"):
+        assert key in r, key
+
+
+def test_late_cycles_are_attributed_to_the_run_queue_when_it_explains_half_or_more():
+    lateness = [0, 150_000, 250_000, 1_000_000, 3_000_000, 400_000]
+    delay = [0, 150_000, 0, 600_000, 1_000_000, 200_000]
+    # over 200 us: 250 us (no delay), 1 ms (0.6 ms delay: explained), 3 ms (1 ms: not), 400 us (200 us: explained)
+    assert attribute_late_cycles(lateness, delay, 200_000) == (4, 2)
+    assert attribute_late_cycles([], [], 200_000) == (0, 0)
+
+
+def test_median_rows_per_configuration():
+    runs = {"a": [{"x": 1.0}, {"x": 9.0}, {"x": 3.0}], "b": [], "c": [{"x": 2.0}, {"x": 4.0}]}
+    assert median_rows(runs, keys=("x",)) == {"a": {"x": 3.0}, "c": {"x": 3.0}}
+
+
+def test_proc_parsers_and_counter_deltas():
+    stat = "cpu  834507 189 46601 1047997 1733 0 2564 2364 0 0\ncpu0 1 2 3 4 5 6 7 8 9 10\n"
+    assert read_stat_steal_ticks(stat) == 2364
+    assert read_stat_steal_ticks("cpu  1 2 3 4\n") == 0  # old kernels without the column
+    status = "Name:\tpython\nVmLck:\t   12 kB\nvoluntary_ctxt_switches:\t800\nnonvoluntary_ctxt_switches:\t3\n"
+    assert _status_fields(status, ("VmLck", "nonvoluntary_ctxt_switches")) == {
+        "VmLck": 12, "nonvoluntary_ctxt_switches": 3}
+    a = {"wall_ns": 0, "cpu_ns": 0, "steal_ns": 10_000_000, "run_delay_ns": 5_000, "voluntary_ctxt_switches": 10,
+         "nonvoluntary_ctxt_switches": -1}
+    b = {"wall_ns": 2_000_000_000, "cpu_ns": 100_000_000, "steal_ns": 40_000_000, "run_delay_ns": 3_005_000,
+         "voluntary_ctxt_switches": 410, "nonvoluntary_ctxt_switches": 7}
+    d = counters_delta(a, b)
+    assert d == {"steal_ms": 30.0, "run_delay_ms": 3.0, "voluntary_ctxt_switches": 400,
+                 "involuntary_ctxt_switches": -1, "cpu_percent": 5.0}
+
+
+def test_realtime_state_round_trips_through_restore():
+    before = realtime_state()
+    assert before["policy"] in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+    assert before["cpus"] and before["locked_kb"] >= -1
+    changed = False
+    try:
+        os.sched_setaffinity(0, {before["cpus"][0]})
+        if before["policy"] == "SCHED_OTHER":
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))  # needs no privilege
+        changed = True
+        now = realtime_state()
+        assert now["cpus"] == before["cpus"][:1]
+        assert before["policy"] != "SCHED_OTHER" or now["policy"] == "SCHED_BATCH"
+    finally:
+        warnings = restore_realtime(before)
+    assert changed and warnings == []
+    after = realtime_state()
+    assert (after["policy"], after["priority"], after["cpus"]) == (before["policy"], before["priority"],
+                                                                    before["cpus"])
 
 
 def test_apply_realtime_returns_warnings_not_exceptions():
@@ -212,3 +336,24 @@ def test_gc_budget_collects_on_its_schedule():
     finally:
         budget.restore()
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_bench_latency_cli_reports_what_was_in_effect_and_restores_it(capsys):
+    import json
+
+    from weldctl.cli import main
+
+    before = realtime_state()
+    assert main(["bench", "latency", "--json", "--seconds", "0.05", "--sleeper", "nanosleep",
+                 "--busy-wait-us", "250", "--slack-ns", "3"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["cycles"] == 10 and r["sleeper"] == "nanosleep" and r["busy_wait_s"] == pytest.approx(250e-6)
+    assert r["realtime"]["policy"] == before["policy"]
+    if before["policy"] == "SCHED_OTHER":
+        assert r["timer_slack_ns"] == 3 == r["realtime"]["timer_slack_ns"]
+    assert 0 <= r["late_cycles_run_delay"] <= r["late_cycles"] <= r["cycles"]
+    assert r["lateness_p50_us"] <= r["lateness_p99_us"] <= r["lateness_max_us"]
+    after = realtime_state()
+    assert (after["policy"], after["cpus"], after["timer_slack_ns"]) == (before["policy"], before["cpus"],
+                                                                         before["timer_slack_ns"])
+    assert main(["bench", "latency", "--seconds", "0"]) == 1

@@ -123,6 +123,9 @@ class Bus:
     host: str = text(default="127.0.0.1")
     port: int = num(0, 65535, default=29536)
     max_load_fraction: float = num(0.05, 0.95, default=0.6)
+    feedback_delay_cycles: int = num(0, 8, default=2, help="cycles from a position command to the feedback that "
+                                     "shows it (CSP: latched at the next SYNC, reported with the one after); the "
+                                     "following-error monitor compares against the command this many cycles old")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -218,6 +221,12 @@ class Control:
                                                   help="robot 1's gripper + sensor compliance, TCP axes")
     engage_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")
     release_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")
+    wrench_filter_hz: float = num(1.0, 1000.0, default=40.0, unit="Hz",
+                                  help="corner of the low-pass on the measured wrenches the force loops see "
+                                       "(well above their bandwidth, below the controller's Nyquist frequency)")
+    deflection_filter_hz: float = num(0.1, 1000.0, default=5.0, unit="Hz",
+                                      help="corner of each of the two low-pass stages on robot 1's force "
+                                           "behind the torch's grasp-deflection term")
 
     def check(self, ctx: Context, path: str) -> None:
         for name in ("outer", "inner"):
@@ -255,7 +264,10 @@ class Sensor:
 @dataclass(frozen=True, kw_only=True)
 class Scheduler:
     period_s: float = num(0.001, 0.02, unit="s")
-    busy_wait_s: float = num(0.0, 0.002, default=0.0002, unit="s")
+    busy_wait_s: float = num(0.0, 0.002, default=0.0003, unit="s",
+                             help="busy-wait tail before each deadline; absorbs the kernel's late wake-up")
+    timer_slack_ns: int = num(0, 50_000_000, default=1, unit="ns",
+                              help="prctl(PR_SET_TIMERSLACK) for the cycle thread; 0 = keep the kernel's")
     cpu: int = num(-1, 1023, default=-1, help="-1 = no affinity")
     fifo_priority: int = num(0, 99, default=0, help="0 = do not request SCHED_FIFO")
     mlockall: bool = False

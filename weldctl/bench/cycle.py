@@ -5,7 +5,10 @@ enable -> approach -> weld to `welding` in lockstep, then times `daemon.step()` 
 the weld (the plant step between cycles is not timed), with the collector frozen and automatic collection off
 exactly as `run_forever` does (its generation-0 budget runs between cycles, untimed). Per-stage figures come
 from the daemon's own `CycleStats`. Part 2 is `weldctl bench latency`'s scheduler test for S seconds with
-the cell's scheduler settings. The machine is a shared 2-core box: its load average is part of the output.
+the cell's scheduler settings (put back afterwards), reporting what was in effect (timer slack, busy-wait tail,
+policy, CPUs) and what explains the tail (wake-up lateness before the tail, steal time, run-queue delay, context
+switches, late cycles with other tasks on the CPU). The machine is a shared 2-core box: its load average is part of
+the output.
 """
 
 from __future__ import annotations
@@ -150,7 +153,7 @@ def run_bench(cycles: int, latency_seconds: float, scenario: str = "paper") -> d
     """Both parts; one plain dict with the JSON keys of issue 6 item 9 plus details."""
     from weldctl.bench.latency import latency_test
     from weldctl.runtime.clock import MonotonicClock
-    from weldctl.runtime.scheduler import apply_realtime_config
+    from weldctl.runtime.scheduler import apply_realtime_config, realtime_state, restore_realtime
 
     t_setup = time.monotonic()
     rig = LockstepRig(scenario)
@@ -160,17 +163,24 @@ def run_bench(cycles: int, latency_seconds: float, scenario: str = "paper") -> d
     result["cycles_requested"] = cycles
     result["setup_s"] = setup_s
     sched_cfg = rig.cell.scheduler
+    saved = realtime_state()
+    # The cell's own settings, as the daemon applies them; put back afterwards since this may be a longer-lived
+    # process (the tests call `main()` in-process, and must not go on under SCHED_FIFO).
     warnings = apply_realtime_config(sched_cfg)
+    result["realtime"] = realtime_state()
     if latency_seconds > 0:
         clock = MonotonicClock()
         try:
-            lat = latency_test(latency_seconds, sched_cfg.period_s, sched_cfg.busy_wait_s, clock)
+            lat = latency_test(latency_seconds, sched_cfg.period_s, sched_cfg.busy_wait_s, clock,
+                               timer_slack_ns=sched_cfg.timer_slack_ns)
         finally:
             clock.close()
+            restore_realtime(saved)
         result.update({"lateness_us_p50": lat["lateness_p50_us"], "lateness_us_p99": lat["lateness_p99_us"],
                        "lateness_us_p999": lat["lateness_p999_us"], "lateness_us_max": lat["lateness_max_us"],
                        "latency": lat})
     else:
+        restore_realtime(saved)
         result.update({"lateness_us_p50": 0.0, "lateness_us_p99": 0.0, "lateness_us_p999": 0.0,
                        "lateness_us_max": 0.0, "latency": None})
     result["realtime_warnings"] = warnings
@@ -219,10 +229,18 @@ def run(args) -> int:
         print(f"  {name:<12} {r['stages_p50'][name]:>6.1f}   {p99:>6.1f}")
     if r["latency"] is not None:
         lat = r["latency"]
+        rt = lat["realtime"] or {}
         print(f"  scheduler lateness us ({lat['cycles']} cycles of {lat['period_s'] * 1e3:g} ms, busy-wait "
-              f"{lat['busy_wait_s'] * 1e6:g} us): p50 {r['lateness_us_p50']:.1f}  p99 {r['lateness_us_p99']:.1f} "
-              f"[{_verdict(r['lateness_us_p99'], t['lateness_us_p99'])} vs {t['lateness_us_p99']:g}]  "
-              f"max {r['lateness_us_max']:.1f}, overruns {lat['overruns']}")
+              f"{lat['busy_wait_s'] * 1e6:g} us, slack {lat['timer_slack_ns']} ns, {rt.get('policy', '?')} "
+              f"{rt.get('priority', '?')}, CPUs {rt.get('cpus', '?')}): p50 {r['lateness_us_p50']:.1f}  p99 "
+              f"{r['lateness_us_p99']:.1f} [{_verdict(r['lateness_us_p99'], t['lateness_us_p99'])} vs "
+              f"{t['lateness_us_p99']:g}]  p99.9 {r['lateness_us_p999']:.1f}  max {r['lateness_us_max']:.1f}, "
+              f"overruns {lat['overruns']}")
+        print(f"    kernel wake-up before the tail us: p50 {lat['wake_p50_us']:.1f}  p99 {lat['wake_p99_us']:.1f}; "
+              f"{lat['late_cycles']} cycles over {lat['late_threshold_us']:g} us late, "
+              f"{lat['late_cycles_run_delay']} with other tasks on the CPU; steal {lat['steal_ms']:.0f} ms, "
+              f"run delay {lat['run_delay_ms']:.1f} ms, {lat['involuntary_ctxt_switches']} involuntary "
+              "context switches during it")
     print(f"  gc: {r['gc']['collections']} generation-0 collections between cycles, max {r['gc']['max_us']:.0f} us")
     if r["fault"]:
         print(f"  fault during the run: {r['fault']}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import os
 import time
 from typing import Protocol
@@ -13,7 +14,8 @@ from weldctl.errors import WeldctlError
 CLOCK_MONOTONIC = time.CLOCK_MONOTONIC
 TFD_CLOEXEC = os.O_CLOEXEC  # timerfd_create(2): TFD_CLOEXEC has the value of O_CLOEXEC
 TFD_TIMER_ABSTIME = 1  # <sys/timerfd.h>: TFD_TIMER_ABSTIME = 1 << 0
-SLEEPERS = ("timerfd", "sleep")
+TIMER_ABSTIME = 1  # <time.h>, for clock_nanosleep(2)
+SLEEPERS = ("timerfd", "nanosleep", "sleep")
 
 
 class Clock(Protocol):
@@ -26,6 +28,9 @@ class Clock(Protocol):
     def sleep_until_ns(self, deadline_ns: int, spin_ns: int = 0) -> None:
         """Return at or after `deadline_ns`; the last `spin_ns` before it are busy-waited. Real-time safe."""
         ...
+
+    # Optional: `last_wake_late_ns`, how late the kernel's wake-up came relative to the sleep's own target
+    # (`deadline_ns - spin_ns`), -1 when the last call did not sleep. The scheduler records it when present.
 
 
 class _Timespec(ctypes.Structure):
@@ -83,21 +88,59 @@ class _TimerFd:
             self.fd = -1
 
 
+class _NanoSleep:
+    """clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) through ctypes (Python's stdlib does not expose it).
+
+    Unlike timerfd, the kernel applies the thread's timer slack to this sleep (50 µs by default for
+    SCHED_OTHER threads; none under SCHED_FIFO), so it is only as good as `prctl(PR_SET_TIMERSLACK)` makes it.
+    """
+
+    def __init__(self) -> None:
+        libc_name = ctypes.util.find_library("c") or "libc.so.6"
+        try:
+            self._nanosleep = ctypes.CDLL(libc_name, use_errno=True).clock_nanosleep
+        except (OSError, AttributeError) as exc:
+            raise WeldctlError(f"clock_nanosleep is not available through {libc_name}: {exc}") from exc
+        self._nanosleep.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p)
+        self._nanosleep.restype = ctypes.c_int
+        self._ts = _Timespec()  # preallocated, as for the timerfd
+        self._ts_ref = ctypes.byref(self._ts)
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        self._ts.tv_sec = deadline_ns // 1_000_000_000
+        self._ts.tv_nsec = deadline_ns % 1_000_000_000
+        # Returns EINTR (as its return value, not errno) on a signal: sleep again to the same absolute time.
+        while self._nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ts_ref, None) == errno.EINTR:
+            pass
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
 class MonotonicClock:
     """CLOCK_MONOTONIC (never stepped by NTP or date changes) with an absolute-deadline sleep.
 
-    sleeper="timerfd" arms a timerfd at the absolute deadline; sleeper="sleep" uses
+    sleeper="timerfd" arms a timerfd at the absolute deadline; sleeper="nanosleep" calls
+    clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) through ctypes; sleeper="sleep" uses
     time.sleep(deadline - now), which on Python >= 3.11 is clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)
     on the deadline CPython derives from its own monotonic read (bpo-21302), so both are absolute to within
     one clock read. Python's stdlib has no clock_nanosleep of its own. Compare them on the target with
-    `weldctl bench latency --sleeper ...`.
+    `weldctl bench latency --sleeper ...` (or all at once with `--matrix`).
+
+    `last_wake_late_ns` is how late the kernel woke the thread relative to the sleep's target (the deadline
+    minus the busy-wait tail), -1 if the last call did not sleep: when its tail exceeds the tail length, the
+    tail was too short for that wake-up (or the CPU was taken away).
     """
+
+    real_time = True  # a real clock: the scheduler sets the thread's timer slack for it
 
     def __init__(self, sleeper: str = "timerfd") -> None:
         if sleeper not in SLEEPERS:
             raise WeldctlError(f"clock sleeper {sleeper!r} is not one of {', '.join(SLEEPERS)}")
         self.sleeper = sleeper
         self._timerfd = _TimerFd() if sleeper == "timerfd" else None
+        self._nanosleep = _NanoSleep() if sleeper == "nanosleep" else None
+        self.last_wake_late_ns = -1
 
     def now_ns(self) -> int:
         """CLOCK_MONOTONIC in ns. Real-time safe."""
@@ -110,8 +153,13 @@ class MonotonicClock:
         if coarse_ns > now:
             if self._timerfd is not None:
                 self._timerfd.sleep_until_ns(coarse_ns)
+            elif self._nanosleep is not None:
+                self._nanosleep.sleep_until_ns(coarse_ns)
             else:
                 time.sleep((coarse_ns - now) * 1e-9)
+            self.last_wake_late_ns = time.clock_gettime_ns(CLOCK_MONOTONIC) - coarse_ns
+        else:
+            self.last_wake_late_ns = -1
         # The tail spins on the clock itself, so the wake-up can only be late, never early.
         while time.clock_gettime_ns(CLOCK_MONOTONIC) < deadline_ns:
             pass
@@ -124,6 +172,8 @@ class MonotonicClock:
 
 class VirtualClock:
     """A clock that only moves when told: a sleep jumps straight to the deadline (lockstep runs, tests)."""
+
+    real_time = False
 
     def __init__(self, start_ns: int = 0) -> None:
         self._now_ns = int(start_ns)

@@ -59,6 +59,7 @@ ENABLE_TIMEOUT_CYCLES = 400
 _OP_ENABLED = int(DriveState.OPERATION_ENABLED)
 # A category 1 stop holds the last command this long (50 ms) so the servos settle before the drives go off.
 STOP_SETTLE_CYCLES = 10
+SENT_RING = 8  # commands kept for the following-error monitor (more than any bus's feedback delay)
 
 
 @dataclass
@@ -121,6 +122,11 @@ class Daemon:
         self.dio = dio  # digital inputs (collision sensor), optional
         self.inputs_mask = 0
         self.q_sent = np.zeros(n)  # the command actually sent last cycle (after the command check)
+        # The commands sent in the last SENT_RING cycles: the following-error monitor compares the feedback with
+        # the command as old as each bus's feedback_delay_cycles (1 for in-process drivers).
+        self._sent_ring = np.zeros((SENT_RING, n))
+        self._q_ref = np.zeros(n)
+        self._fb_delay = [min(SENT_RING - 1, max(1, int(getattr(g, "feedback_delay_cycles", 1)))) for g in self.servos]
         self._q_sub = np.zeros(n)
         self._h_ext, self._h_int = np.zeros(6), np.zeros(6)
         self._h_E, self._h_I = np.zeros(12), np.zeros(12)
@@ -143,6 +149,12 @@ class Daemon:
         self.gravity_path: str | None = None  # where `gravity` with save=true writes the calibration
 
     # ------------------------------------------------------------------ setup (may block)
+    def _sent_reference(self) -> np.ndarray:
+        """Per robot, the command sent feedback_delay_cycles ago: what this cycle's feedback should show."""
+        for j, d in enumerate(self._fb_delay):
+            self._q_ref[6 * j:6 * j + 6] = self._sent_ring[(self.cycle - d) % SENT_RING, 6 * j:6 * j + 6]
+        return self._q_ref
+
     def open(self) -> None:
         """Bring every driver up; drives stay disabled. Raises DriverError naming the device."""
         for s in self.sensors:
@@ -155,6 +167,7 @@ class Daemon:
         self.q_hold[:] = self.q_fb
         self.q_cmd[:] = self.q_fb
         self.q_sent[:] = self.q_fb
+        self._sent_ring[:] = self.q_fb
 
     def close(self) -> None:
         for g in self.servos:
@@ -516,7 +529,7 @@ class Daemon:
         else:
             mon.ft_bad = [None, None]
         if state != "enabling":
-            checks.append(safety.check_following(lim, self.q_sent, self.q_fb, cyc))
+            checks.append(safety.check_following(lim, self._sent_reference(), self.q_fb, cyc))
         checks.append(safety.check_overrun(mon, lim, overran, cyc))
         if state == "calibrating":
             checks.append(safety.check_calibration_load(lim, self.ft, self.ft_fresh, self.cal.f_ref_n,
@@ -565,11 +578,13 @@ class Daemon:
         if self.state in ("disabled", "enabling") or self.drives_disabled:
             self.mon.reset_commands(self.q_fb)
             self.q_sent[:] = self.q_fb
+            self._sent_ring[self.cycle % SENT_RING] = self.q_fb
             for g in self.servos:
                 g.sync()
             return
         self._check_command()
         self.q_sent[:] = self.q_cmd
+        self._sent_ring[self.cycle % SENT_RING] = self.q_cmd
         for j, g in enumerate(self.servos):
             cmd = self.commands[j]
             cmd.pos_cmd_rad[:] = self.q_cmd[6 * j:6 * j + 6]

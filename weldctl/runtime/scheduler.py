@@ -15,6 +15,17 @@ p50 and at most 6 µs. So the cycle calls `GcBudget.step()` from its publish sta
 cycles it collects generation 0, and every `full_every_steps` such steps generations 0-1, timing each
 (`max_us`). Frozen objects are never scanned again, and a hot path that creates no containers leaves
 nothing for either pass to do; `collected` counting up means some code builds reference cycles.
+
+Wake-up lateness (measured on the shared 2-core KVM dev box, 5 ms period, `weldctl bench latency --matrix`):
+the kernel's timer wake-up itself arrives 50-170 µs late at p50 whatever the sleeper (timerfd,
+clock_nanosleep, time.sleep, select) or policy, and its p99 under SCHED_FIFO is 130-650 µs: that is the
+virtual machine's timer delivery, and the busy-wait tail (`busy_wait_s`, default 300 µs) exists to absorb
+it. Under SCHED_OTHER the p99 is 1-5 ms at any tail length, and /proc/self/schedstat's run delay accounts for
+most late cycles: other processes on the box hold the CPU. Under SCHED_FIFO the run delay is ~0, yet about
+1% of cycles are still 0.2-7 ms late: the hypervisor takes the vCPU away (a SCHED_FIFO busy loop pinned to
+one CPU sees clock gaps of up to 4 ms, 1-7 % of wall time, with no run delay). No setting inside the
+guest removes that part. The timer slack is set to 1 ns at `start()`: it does not touch timerfd (the
+kernel arms it without slack) but shortens clock_nanosleep/select wake-ups by ~30-60 µs at p50.
 """
 
 from __future__ import annotations
@@ -38,7 +49,12 @@ log = logging.getLogger("weldctl.runtime")
 MCL_CURRENT = 1  # <sys/mman.h>
 MCL_FUTURE = 2
 PR_SET_TIMERSLACK = 29  # <linux/prctl.h>
+PR_GET_TIMERSLACK = 30
 CAP_IPC_LOCK = 14  # <linux/capability.h>
+DEFAULT_BUSY_WAIT_S = 0.0003  # see the module docstring: covers the VM's timer wake-up p99 under SCHED_FIFO
+DEFAULT_TIMER_SLACK_NS = 1
+POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR",
+                os.SCHED_BATCH: "SCHED_BATCH", os.SCHED_IDLE: "SCHED_IDLE"}
 
 
 class Scheduler:
@@ -47,9 +63,15 @@ class Scheduler:
     Usage: `start()` once, then each cycle `lateness_ns = wait_next()` followed by the cycle's work.
     `wait_next()` returns how late the wake-up was relative to the deadline it served (>= 0 on a
     real clock with the busy-wait tail; 0 on a virtual clock unless the caller ran past the deadline).
+    `wake_lateness` records how late the kernel woke the thread relative to the start of the busy-wait
+    tail (clocks that report it): where it exceeds `busy_wait_s`, the tail was too short for that wake-up.
+
+    `start()` sets the calling thread's timer slack to `timer_slack_ns` on a real clock (0 leaves it): the
+    slack is per thread, and the thread that starts the schedule is the one that sleeps on it.
     """
 
-    def __init__(self, period_s: float, clock: Clock | None = None, busy_wait_s: float = 0.0002) -> None:
+    def __init__(self, period_s: float, clock: Clock | None = None, busy_wait_s: float = DEFAULT_BUSY_WAIT_S,
+                 timer_slack_ns: int = DEFAULT_TIMER_SLACK_NS) -> None:
         if not period_s > 0.0:
             raise WeldctlError(f"scheduler period_s = {period_s} must be positive")
         if not 0.0 <= busy_wait_s < period_s:
@@ -58,9 +80,16 @@ class Scheduler:
             )
         self.period_ns = round(period_s * 1e9)
         self.period_s = self.period_ns * 1e-9
+        if timer_slack_ns < 0:
+            raise WeldctlError(f"scheduler timer_slack_ns = {timer_slack_ns} must not be negative")
         self.busy_wait_ns = round(busy_wait_s * 1e9)
+        self.timer_slack_ns = int(timer_slack_ns)
+        self.timer_slack_ns_in_effect = -1  # read back at start() on a real clock
+        self.warnings: list[str] = []
         self.clock = clock if clock is not None else MonotonicClock()
+        self._reports_wake = hasattr(self.clock, "last_wake_late_ns")
         self.lateness = Histogram(bin_ns=1000, n_bins=max(1000, 4 * self.period_ns // 1000))
+        self.wake_lateness = Histogram(bin_ns=1000, n_bins=max(1000, 4 * self.period_ns // 1000))
         self.start_ns = 0
         self.deadline_ns = 0  # deadline served by the last wait_next()
         self.cycle = 0  # index k of that deadline: deadline_ns == start_ns + k * period_ns
@@ -75,12 +104,20 @@ class Scheduler:
 
     @classmethod
     def from_config(cls, cfg, clock: Clock | None = None) -> Scheduler:
-        """From a `weldctl.config.Scheduler` section (period_s, busy_wait_s)."""
-        return cls(cfg.period_s, clock, busy_wait_s=cfg.busy_wait_s)
+        """From a `weldctl.config.Scheduler` section (period_s, busy_wait_s, timer_slack_ns)."""
+        return cls(cfg.period_s, clock, busy_wait_s=cfg.busy_wait_s,
+                   timer_slack_ns=getattr(cfg, "timer_slack_ns", DEFAULT_TIMER_SLACK_NS))
 
     def start(self, start_ns: int | None = None) -> None:
         """Anchor the schedule: deadline k is `start_ns + k * period_ns`; the first wait_next() serves k = 1.
         Defaults to the clock's now. Not real-time safe (call once before the loop)."""
+        if getattr(self.clock, "real_time", False):
+            if self.timer_slack_ns > 0:
+                warning = set_timer_slack(self.timer_slack_ns)
+                if warning is not None and warning not in self.warnings:
+                    self.warnings.append(warning)
+                    log.warning("scheduler: %s", warning)
+            self.timer_slack_ns_in_effect = read_timer_slack_ns()
         self.start_ns = self.clock.now_ns() if start_ns is None else int(start_ns)
         self.deadline_ns = self.start_ns
         self.cycle = 0
@@ -112,6 +149,10 @@ class Scheduler:
             self.consecutive_overruns = 0
         clock.sleep_until_ns(nxt, self.busy_wait_ns)
         lateness = clock.now_ns() - nxt
+        if self._reports_wake:
+            wake = clock.last_wake_late_ns
+            if wake >= 0:
+                self.wake_lateness.record(wake)
         self.deadline_ns = nxt
         self.cycle += skipped + 1
         self.cycles += 1
@@ -138,11 +179,15 @@ class Scheduler:
             "max_consecutive_overruns": self.max_consecutive_overruns,
             "overrun_fraction": self.overrun_fraction,
             "lateness": self.lateness.summary_us(),
+            "wake_lateness": self.wake_lateness.summary_us(),
+            "busy_wait_s": self.busy_wait_ns * 1e-9,
+            "timer_slack_ns": self.timer_slack_ns_in_effect,
         }
 
     def reset_stats(self) -> None:
         """Forget counters and lateness (e.g. after warm-up); the schedule itself is kept."""
         self.lateness.reset()
+        self.wake_lateness.reset()
         self.cycles = self.overruns = self.missed_deadlines = 0
         self.consecutive_overruns = self.max_consecutive_overruns = 0
 
@@ -162,8 +207,31 @@ def _has_capability(bit: int) -> bool:
     return False
 
 
+def set_timer_slack(slack_ns: int) -> str | None:
+    """prctl(PR_SET_TIMERSLACK, slack_ns) for the calling thread; a warning string if refused, else None.
+    Not real-time safe."""
+    try:
+        if _libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) != 0:
+            return f"prctl(PR_SET_TIMERSLACK, {slack_ns}) failed: {os.strerror(ctypes.get_errno())}"
+    except (OSError, AttributeError) as exc:
+        return f"prctl(PR_SET_TIMERSLACK) unavailable: {exc}"
+    return None
+
+
+def read_timer_slack_ns() -> int:
+    """The calling thread's timer slack in ns (prctl PR_GET_TIMERSLACK: /proc only has the main thread's),
+    -1 if unavailable. Not real-time safe."""
+    try:
+        prctl = _libc().prctl
+        prctl.restype = ctypes.c_long
+        slack = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    except (OSError, AttributeError):
+        return -1
+    return int(slack) if slack >= 0 else -1
+
+
 def apply_realtime(
-    *, cpu: int = -1, fifo_priority: int = 0, mlockall: bool = False, timer_slack_ns: int = 1
+    *, cpu: int = -1, fifo_priority: int = 0, mlockall: bool = False, timer_slack_ns: int = DEFAULT_TIMER_SLACK_NS
 ) -> list[str]:
     """Apply the process's real-time settings where permitted; return one warning per setting that failed
     (each also logged once). Not real-time safe: call at setup, before the loop.
@@ -194,12 +262,9 @@ def apply_realtime(
     if mlockall:
         warnings.extend(_mlockall())
     if timer_slack_ns > 0:
-        try:
-            if _libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0) != 0:
-                warnings.append(f"prctl(PR_SET_TIMERSLACK, {timer_slack_ns}) failed: "
-                                f"{os.strerror(ctypes.get_errno())}")
-        except (OSError, AttributeError) as exc:
-            warnings.append(f"prctl(PR_SET_TIMERSLACK) unavailable: {exc}")
+        warning = set_timer_slack(timer_slack_ns)
+        if warning is not None:
+            warnings.append(warning)
     for w in warnings:
         log.warning("real-time setup: %s", w)
     return warnings
@@ -229,7 +294,118 @@ def _mlockall() -> list[str]:
 
 def apply_realtime_config(cfg) -> list[str]:
     """`apply_realtime` from a `weldctl.config.Scheduler` section. Not real-time safe."""
-    return apply_realtime(cpu=cfg.cpu, fifo_priority=cfg.fifo_priority, mlockall=cfg.mlockall)
+    return apply_realtime(cpu=cfg.cpu, fifo_priority=cfg.fifo_priority, mlockall=cfg.mlockall,
+                          timer_slack_ns=getattr(cfg, "timer_slack_ns", DEFAULT_TIMER_SLACK_NS))
+
+
+def _status_fields(text: str, names: tuple[str, ...]) -> dict[str, int]:
+    """Integer fields (first number after the colon) of a /proc/<pid>/status text."""
+    out = {}
+    for line in text.splitlines():
+        key, _, rest = line.partition(":")
+        if key in names:
+            try:
+                out[key] = int(rest.split()[0])
+            except (IndexError, ValueError):
+                pass
+    return out
+
+
+def realtime_state() -> dict:
+    """What is in effect for this process now: policy, priority, nice, CPUs, timer slack, locked memory.
+    For reports and for `restore_realtime`. Not real-time safe."""
+    policy = os.sched_getscheduler(0)
+    try:
+        with open("/proc/self/status") as f:
+            locked_kb = _status_fields(f.read(), ("VmLck",)).get("VmLck", -1)
+    except OSError:
+        locked_kb = -1
+    return {"policy": POLICY_NAMES.get(policy, str(policy)), "priority": os.sched_getparam(0).sched_priority,
+            "nice": os.getpriority(os.PRIO_PROCESS, 0), "cpus": sorted(os.sched_getaffinity(0)),
+            "timer_slack_ns": read_timer_slack_ns(), "locked_kb": locked_kb}
+
+
+def restore_realtime(state: dict) -> list[str]:
+    """Put back what `realtime_state()` returned (policy, CPUs, timer slack; unlock memory if it was not
+    locked), e.g. after a benchmark inside a longer-lived process. Returns a warning per failure. Not
+    real-time safe."""
+    warnings = []
+    inverse = {name: num for num, name in POLICY_NAMES.items()}
+    try:
+        os.sched_setscheduler(0, inverse[state["policy"]], os.sched_param(state["priority"]))
+    except (KeyError, OSError, ValueError) as exc:
+        warnings.append(f"restoring {state['policy']} failed: {exc}")
+    try:
+        os.sched_setaffinity(0, state["cpus"])
+    except (OSError, ValueError) as exc:
+        warnings.append(f"restoring the CPU set {state['cpus']} failed: {exc}")
+    if state["timer_slack_ns"] > 0:
+        warning = set_timer_slack(state["timer_slack_ns"])
+        if warning is not None:
+            warnings.append(warning)
+    if state["locked_kb"] == 0 and realtime_state()["locked_kb"] > 0:
+        try:
+            _libc().munlockall()
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"munlockall unavailable: {exc}")
+    return warnings
+
+
+def _clk_tck() -> int:
+    try:
+        return os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError):
+        return 100
+
+
+def read_stat_steal_ticks(text: str) -> int:
+    """The steal column (8th value) of /proc/stat's aggregate `cpu` line, in USER_HZ ticks; 0 if absent."""
+    for line in text.splitlines():
+        if line.startswith("cpu "):
+            fields = line.split()
+            return int(fields[8]) if len(fields) > 8 else 0
+    return 0
+
+
+def process_counters() -> dict:
+    """Counters that explain lateness, to difference over a run (`counters_delta`): the host's steal time
+    over all CPUs (/proc/stat), this process's run-queue delay (/proc/self/schedstat: runnable but not
+    running, i.e. other tasks of this kernel had the CPU), its voluntary/involuntary context switches, its
+    CPU time and the wall clock. Not real-time safe."""
+    out = {"wall_ns": time.monotonic_ns(), "cpu_ns": time.process_time_ns(), "steal_ns": -1, "run_delay_ns": -1,
+           "voluntary_ctxt_switches": -1, "nonvoluntary_ctxt_switches": -1}
+    try:
+        with open("/proc/stat") as f:
+            out["steal_ns"] = read_stat_steal_ticks(f.read()) * 1_000_000_000 // _clk_tck()
+    except OSError:
+        pass
+    try:
+        with open("/proc/self/schedstat") as f:
+            out["run_delay_ns"] = int(f.read().split()[1])
+    except (OSError, IndexError, ValueError):
+        pass
+    try:
+        with open("/proc/self/status") as f:
+            fields = _status_fields(f.read(), ("voluntary_ctxt_switches", "nonvoluntary_ctxt_switches"))
+        out.update(fields)
+    except OSError:
+        pass
+    return out
+
+
+def counters_delta(before: dict, after: dict) -> dict:
+    """What happened between two `process_counters()`: steal_ms (all CPUs; the hypervisor's own count, which
+    can read low), run_delay_ms, voluntary/involuntary context switches, cpu_percent of one CPU. A counter
+    unreadable at either end reads -1."""
+    def d(key):
+        return after[key] - before[key] if after[key] >= 0 and before[key] >= 0 else -1
+
+    wall = after["wall_ns"] - before["wall_ns"]
+    steal, delay = d("steal_ns"), d("run_delay_ns")
+    return {"steal_ms": steal / 1e6 if steal >= 0 else -1.0, "run_delay_ms": delay / 1e6 if delay >= 0 else -1.0,
+            "voluntary_ctxt_switches": d("voluntary_ctxt_switches"),
+            "involuntary_ctxt_switches": d("nonvoluntary_ctxt_switches"),
+            "cpu_percent": 100.0 * (after["cpu_ns"] - before["cpu_ns"]) / wall if wall > 0 else 0.0}
 
 
 class GcBudget:
