@@ -15,6 +15,8 @@ def register(subparsers) -> None:
     parser.add_argument("--socket", help="IPC socket path (default: scheduler.ipc_socket)")
     parser.add_argument("--gravity", metavar="FILE", help="wrist-sensor calibration JSON (bias, mass, centre), "
                         "written by `weldctl calibrate-ft`; missing = not yet calibrated (a warning)")
+    parser.add_argument("--fifo-priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority 1-99 for the cycle (overrides scheduler.fifo_priority; 0 = none)")
     parser.add_argument("--max-cycles", type=int, help="stop after N cycles (tests)")
     parser.set_defaults(func=run)
 
@@ -37,6 +39,7 @@ def run(args) -> int:
 
     from weldctl.config import load_cell
     from weldctl.drivers import make_sensor, make_servo_group
+    from weldctl.errors import ConfigError
     from weldctl.planning.plan import Plan, Planner
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.daemon import Daemon, run_forever
@@ -50,6 +53,10 @@ def run(args) -> int:
     cell = load_cell(args.config)
     if args.socket:
         cell = replace(cell, scheduler=replace(cell.scheduler, ipc_socket=args.socket))
+    if args.fifo_priority is not None:
+        if not 0 <= args.fifo_priority <= 99:
+            raise ConfigError(f"--fifo-priority = {args.fifo_priority} must be in [0, 99]")
+        cell = replace(cell, scheduler=replace(cell.scheduler, fifo_priority=args.fifo_priority))
     plan = Plan.load(args.plan) if args.plan else Planner(cell).plan()
     # A calibration file that is missing is a cell not yet calibrated (first start: run `weldctl calibrate-ft`,
     # which saves it here); one that exists but is malformed is a configuration error, and nothing starts.

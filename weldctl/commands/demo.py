@@ -11,6 +11,10 @@ from pathlib import Path
 from weldctl.paths import DEFAULT_CELL
 
 STATE_TIMEOUT_S = 120.0
+# The daemon runs SCHED_FIFO where permitted: on two cores shared with sim-cell (and whatever else runs), a
+# time-shared daemon is preempted for milliseconds (lateness p99 1.3 ms) and overruns; under SCHED_FIFO its
+# lateness p99 was 0.12 ms (`weldctl bench latency --matrix`). The kernel's RT throttling keeps 5 % for others.
+DEMO_FIFO_PRIORITY = 50
 
 
 def register(subparsers) -> None:
@@ -19,6 +23,9 @@ def register(subparsers) -> None:
     parser.add_argument("--scenario", default="paper")
     parser.add_argument("--plots", metavar="DIR", help="write plots of the daemon's telemetry here")
     parser.add_argument("--keep", metavar="DIR", help="keep the run's files (plan, telemetry, logs) here")
+    parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N",
+                        help=f"SCHED_FIFO priority of the daemon's cycle (default {DEMO_FIFO_PRIORITY}; 0 = none; "
+                             "refused without permission: a warning in daemon.log)")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)
 
@@ -89,7 +96,8 @@ def run(args) -> int:
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
                         "--released"], work / "sim-cell.log", "sim-cell ready")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
-                         "--gravity", str(work / "gravity.json")], work / "daemon.log", "weldctl daemon ready")
+                         "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority)],
+                        work / "daemon.log", "weldctl daemon ready")
         with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
             def wait_for(states, label):
                 t0 = time.monotonic()

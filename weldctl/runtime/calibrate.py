@@ -34,8 +34,10 @@ WRIST = slice(3, 6)
 # The daemon refuses a pose that moves a wrist joint further than this from where the run started, or any
 # other joint at all: the calibration envelope is the wrist alone.
 MAX_WRIST_EXCURSION_RAD = np.radians(200.0)
-# Moves run at this fraction of every axis's velocity, acceleration and jerk limit.
-SPEED_FRACTION = 0.5
+# Moves run at this fraction of every axis's velocity, acceleration and jerk limit: the wrist joints' full speed
+# (6-9 rad/s) would put the following error near its 0.05 rad window once the feedback's age jitters by a cycle
+# or two (0.056 rad measured at half speed against sim-cell); a quarter keeps it near half the window.
+SPEED_FRACTION = 0.25
 SETTLE_S = 0.4        # the servos and the sensor's filter at rest before averaging
 AVERAGE_S = 0.3       # readings averaged per pose
 # Fit acceptance: RMS residual per component. The simulated sensors (0.05 N / 0.002 N m noise, averaged)
@@ -44,9 +46,11 @@ MAX_RESIDUAL_N = 0.3
 MAX_RESIDUAL_NM = 0.03
 MIN_MASS_KG = 0.05
 # The daemon stops a calibration whose sensor force magnitude changes by more than this from the start: a
-# hanging gripper's does not change as the wrist turns, beyond twice a bias (~1 N here) and its acceleration
-# (0.8 kg at ~5 m/s^2); a held workpiece reaches it after ~1.5 mm of wrist motion at 1e4 N/m.
-MAX_LOAD_CHANGE_N = 15.0
+# hanging gripper's changes as the wrist turns only by up to twice the bias (~2.6 N with the simulated sensors'
+# 1.3 N) and its own acceleration (< 0.3 N at SPEED_FRACTION); a held workpiece reaches it after ~0.6 mm of
+# wrist motion at 1e4 N/m, early in a jerk-limited move (15 N let the stop reach 94 N of contact force in
+# lockstep; 6 N keeps it below 10 N). A sensor with a larger bias needs a larger value.
+MAX_LOAD_CHANGE_N = 6.0
 
 
 def gravity_in_sensor(R_s_w: np.ndarray) -> np.ndarray:
