@@ -63,6 +63,12 @@ MAX_CHUNK_TICKS = 5  # a late wake-up steps at most this many ticks at once (one
 # sharing two cores with other work stall now and then for 15-20 ms; a real drive on a real bus would use
 # 3. A dead master is still caught by the heartbeat consumer (30 ms) within the 50 ms the issue asks for.
 SIM_SYNC_TIMEOUT_FACTOR = 8.0
+# Plant truth rows for `weldctl demo` (CLOCK_MONOTONIC, internal wrench in m, torch tip and object pose in
+# the world): every 5 ms, the last 5 minutes of them (11 MB).
+TRUTH_EVERY_S = 0.005
+TRUTH_ROWS = 60_000
+TRUTH_COLUMNS = ("t_mono", "h_int_fx", "h_int_fy", "h_int_fz", "h_int_tx", "h_int_ty", "h_int_tz",
+                 "torch_x", "torch_y", "torch_z", *(f"T_obj_{r}{c}" for r in range(3) for c in range(4)))
 MAX_BACKLOG_S = 0.25  # a backlog beyond this is dropped rather than worked off
 IPC_BUDGET_S = 0.0003
 WARMUP_S = 0.02  # plant time stepped before serving, so the first real ticks do not build caches
@@ -210,7 +216,8 @@ class SimCell:
         self.sensors: list[FtSensorEmulator] = []
         self.ipc: IpcServer | None = None
         self.handlers: dict[str, Callable[[dict], object]] = {"status": self._h_status, "inject": self._h_inject,
-                                                              "release": self._h_release, "grasp": self._h_grasp}
+                                                              "release": self._h_release, "grasp": self._h_grasp,
+                                                              "truth_save": self._h_truth_save}
         self.injectors: dict[str, Callable[[str, str, dict], object]] = {
             **dict.fromkeys(_SENSOR_INJECT, self._inject_sensor),
             **dict.fromkeys(_DRIVE_INJECT, self._inject_drive),
@@ -232,6 +239,11 @@ class SimCell:
         # allocation; frozen after warm-up and collected young-only from the loop, as the daemon does.
         self.gc = GcBudget(every_cycles=20, full_every_steps=50)
         self._gc_active = False
+        # The plant's truth for `weldctl demo`: a preallocated ring of TRUTH_COLUMNS rows, one every
+        # TRUTH_EVERY_S of plant time, stamped with CLOCK_MONOTONIC so it lines up with the daemon's telemetry.
+        self._truth_every = max(1, round(TRUTH_EVERY_S / self.tick_s))
+        self._truth = np.zeros((TRUTH_ROWS, len(TRUTH_COLUMNS)))
+        self._truth_n = 0
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -376,6 +388,8 @@ class SimCell:
         # (one epoll_wait when none did): a SYNC then waits for at most the plant step, not the whole tick.
         server.poll(self.clock(), 0.0, step_all=False)
         self._take_samples()
+        if self.ticks % self._truth_every < n_ticks:
+            self._record_truth()
         for em in self.sensors:
             em.poll(now_s)
         if self.ipc is not None:
@@ -489,6 +503,31 @@ class SimCell:
 
     def _h_status(self, args: dict) -> dict:
         return self.status()
+
+    def _record_truth(self) -> None:
+        """One row of the plant's truth into the ring (~10 us): time, internal wrench, torch tip, object pose."""
+        row = self._truth[self._truth_n % TRUTH_ROWS]
+        self._truth_n += 1
+        h = self.plant.true_wrenches_obj()
+        row[0] = time.monotonic()
+        row[1:7] = 0.5 * (h[:6] - h[6:])
+        row[7:10] = self.plant.T_tcp_world(2)[:3, 3]
+        row[10:22] = self.plant.T_obj_world[:3, :].reshape(12)
+
+    def truth(self) -> np.ndarray:
+        """The recorded truth rows, oldest first: (n, len(TRUTH_COLUMNS))."""
+        n = min(self._truth_n, TRUTH_ROWS)
+        i = self._truth_n % TRUTH_ROWS
+        return np.concatenate([self._truth[i:n], self._truth[:i]]) if self._truth_n > TRUTH_ROWS else self._truth[:n]
+
+    def _h_truth_save(self, args: dict) -> dict:
+        """Write the truth ring to args["path"] (.npz, columns named): for the demo's figures. Not RT."""
+        path = args.get("path")
+        if not isinstance(path, str):
+            raise WeldctlError("truth_save: path must be a string")
+        rows = self.truth()
+        np.savez(path, rows=rows, columns=np.array(TRUTH_COLUMNS))
+        return {"rows": len(rows), "path": path}
 
     def _h_release(self, args: dict) -> dict:
         """Open both grippers: the pipes rest in their fixture, the sensors see the grippers (calibrate-ft)."""

@@ -13,7 +13,9 @@ from weldctl.paths import DEFAULT_CELL
 STATE_TIMEOUT_S = 120.0
 # The daemon runs SCHED_FIFO where permitted: on two cores shared with sim-cell (and whatever else runs), a
 # time-shared daemon is preempted for milliseconds (lateness p99 1.3 ms) and overruns; under SCHED_FIFO its
-# lateness p99 was 0.12 ms (`weldctl bench latency --matrix`). The kernel's RT throttling keeps 5 % for others.
+# lateness p99 was 0.12 ms (`weldctl bench latency --matrix`). The simulated cell runs SCHED_FIFO 10 below
+# it: it stands for hardware, which does not stall for the 30-40 ms its drives' watchdogs take for a lost master
+# (it did, time-shared, while other work loaded both cores). The kernel's RT throttling keeps 5 % for others.
 DEMO_FIFO_PRIORITY = 50
 
 
@@ -63,6 +65,37 @@ def _stop(proc: subprocess.Popen | None) -> int | None:
         return proc.wait()
 
 
+def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
+    """The plant's figures over the daemon's welding records (matched on CLOCK_MONOTONIC): internal-force error
+    against the goal and the torch tip's distance from the actual seam curve (nearest point, +-0.05 rad of the
+    daemon's theta at that instant; the feedback delay makes the along-seam position lag by a few cycles)."""
+    import numpy as np
+
+    from weldctl.seam import SeamGeometry
+
+    data = np.load(path)
+    rows = data["rows"]
+    t = np.array([r["t_mono"] for r in weld_records])
+    theta = np.array([r["theta"] for r in weld_records])
+    rows = rows[(rows[:, 0] >= t[0]) & (rows[:, 0] <= t[-1])]
+    if len(rows) == 0:
+        return {"rms_internal_force_error_n": None, "max_internal_force_error_n": None,
+                "max_internal_force_n": None, "rms_torch_error_m": None, "max_torch_error_m": None}
+    err = rows[:, 3] - goal_n
+    th = np.interp(rows[:, 0], t, theta)
+    seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
+    offsets = np.linspace(-0.05, 0.05, 201)
+    T = rows[:, 10:22].reshape(-1, 3, 4)
+    p_obj = seam.point((th[:, None] + offsets[None]).reshape(-1)).reshape(len(rows), len(offsets), 3)
+    p_w = np.einsum("nij,nkj->nki", T[:, :, :3], p_obj) + T[:, None, :, 3]
+    d = np.linalg.norm(p_w - rows[:, None, 7:10], axis=2).min(axis=1)
+    return {"rms_internal_force_error_n": float(np.sqrt(np.mean(err**2))),
+            "max_internal_force_error_n": float(np.abs(err).max()),
+            "max_internal_force_n": float(np.linalg.norm(rows[:, 1:4], axis=1).max()),
+            "rms_torch_error_m": float(np.sqrt(np.mean(d**2))), "max_torch_error_m": float(d.max()),
+            "truth_rows": len(rows)}
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -94,7 +127,8 @@ def run(args) -> int:
         # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
-                        "--released"], work / "sim-cell.log", "sim-cell ready")
+                        "--released", "--fifo-priority", str(max(0, args.fifo_priority - 10))],
+                       work / "sim-cell.log", "sim-cell ready")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
                          "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority)],
                         work / "daemon.log", "weldctl daemon ready")
@@ -140,21 +174,32 @@ def run(args) -> int:
             stats = client.call("stats")
             client.call("record")
             status = client.call("status")
+            sim.call("truth_save", path=str(work / "truth.npz"))
         header, records = read_telemetry(telemetry)
         weld = [r for r in records if r["state"] == "welding"]
         h = np.array([r["h_int"] for r in weld])
         goal = scenario.cell.control.h_int_des[2]
         err = h[:, 2] - goal
+        truth = weld_truth(work / "truth.npz", weld, scenario.cell, goal)
+        say("demo: the same weld in lockstep, for comparison")
+        from weldctl.runtime.lockstep import run_lockstep
+
+        ls = run_lockstep(scenario, plan=plan).summary
         c, lat = stats["compute"], stats["lateness"]
         summary = {
             "control": scenario.cell.control.mode,
             "duration_s": len(weld) * scenario.cell.scheduler.period_s,
             "cycles": status["cycle"],
-            "rms_internal_force_error_n": float(np.sqrt(np.mean(err**2))),
-            "max_internal_force_error_n": float(np.abs(err).max()),
-            "max_internal_force_n": float(np.linalg.norm(h, axis=1).max()),
-            "rms_torch_error_m": None,
-            "max_torch_error_m": None,
+            # The plant's truth over the welding phase, as `weldctl sim` reports it.
+            **truth,
+            # The daemon's own estimate from its sensors.
+            "rms_internal_force_error_est_n": float(np.sqrt(np.mean(err**2))),
+            "max_internal_force_error_est_n": float(np.abs(err).max()),
+            "lockstep": {k: ls[k] for k in ("rms_internal_force_error_n", "max_internal_force_error_n",
+                                            "max_internal_force_n", "rms_torch_error_m", "max_torch_error_m")},
+            "ratio_to_lockstep": {k: truth[k] / ls[k] for k in ("rms_internal_force_error_n",
+                                                                "max_internal_force_error_n", "rms_torch_error_m",
+                                                                "max_torch_error_m") if ls[k]},
             "overruns": stats["overruns"],
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
@@ -163,8 +208,8 @@ def run(args) -> int:
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",
                                                "condition")} for s in calibration["sensors"]],
             "telemetry_dropped": status["telemetry_dropped"],
-            "note": "internal force from the daemon's own sensor estimate; torch error needs the plant's truth "
-                    "(see `weldctl sim`)",
+            "note": "force and torch figures are the simulated cell's truth over the welding state (torch: "
+                    "distance to the seam curve); *_est_n are the daemon's own sensor estimate",
             "work_dir": str(work),
         }
         if args.plots:
@@ -183,8 +228,14 @@ def run(args) -> int:
     elif completed:
         s = summary
         print(f"demo: weld completed in {s['duration_s']:.2f} s ({s['cycles']} cycles, {s['overruns']} overruns)")
-        print(f"  internal force error rms {s['rms_internal_force_error_n']:.3f} N, "
-              f"max {s['max_internal_force_error_n']:.3f} N")
+        if s.get("rms_torch_error_m") is not None:
+            r = s["ratio_to_lockstep"]
+            print(f"  internal force error rms {s['rms_internal_force_error_n']:.4f} N, "
+                  f"max {s['max_internal_force_error_n']:.3f} N (plant truth; "
+                  f"lockstep x{r['rms_internal_force_error_n']:.2f} rms); "
+                  f"the daemon's estimate {s['rms_internal_force_error_est_n']:.4f} N rms")
+            print(f"  torch from the seam rms {1e3 * s['rms_torch_error_m']:.3f} mm, max "
+                  f"{1e3 * s['max_torch_error_m']:.3f} mm (lockstep x{r['max_torch_error_m']:.2f} max)")
         print(f"  compute p50 {s['compute_us_p50']:.0f} us, p99 {s['compute_us_p99']:.0f} us, "
               f"max {s['compute_us_max']:.0f} us; lateness p99 {s['lateness_us_p99']:.0f} us")
         print(f"  files: {work}")

@@ -27,6 +27,9 @@ def register(subparsers) -> None:
     parser.add_argument("--inject", action="append", default=[], metavar="KIND[:TARGET]@T_S",
                         help="inject a fault T_S seconds after the cell is up, e.g. silence:ft2@3 or fault:welder@5 "
                              "(repeatable; kinds as `weldctl sim-inject`)")
+    parser.add_argument("--fifo-priority", type=int, default=0, metavar="N",
+                        help="SCHED_FIFO priority 1-99 for the simulated cell's loop (0 = none): emulated hardware "
+                             "should not stall for tens of ms (the drives' watchdogs take that for a lost master)")
     parser.add_argument("--released", action="store_true",
                         help="start with both grippers open, the pipes in their fixture (F/T calibration); the "
                              "control commands `grasp` and `release` switch later")
@@ -69,7 +72,10 @@ def run(args) -> int:
                               disturbance_at_s=args.disturbance_at)
         if getattr(args, "released", False):
             cell.plant.set_grasped(False)
-        for w in apply_realtime(timer_slack_ns=1):
+        if not 0 <= args.fifo_priority <= 99:
+            print(f"sim-cell: --fifo-priority = {args.fifo_priority} must be in [0, 99]", file=sys.stderr)
+            return 2
+        for w in apply_realtime(timer_slack_ns=1, fifo_priority=args.fifo_priority):
             print(f"sim-cell: warning: {w}", file=sys.stderr)
         try:
             cell.open()

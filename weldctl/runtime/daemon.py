@@ -607,6 +607,7 @@ class Daemon:
         cs = self.cs
         return {
             "t": self.cycle * self.period_s, "cycle": self.cycle, "state": self.state,
+            "t_mono": time.monotonic(),  # wall clock: lines the record up with the simulated cell's truth
             "theta": float(self.ctrl.theta[cs.k]), "k": cs.k,
             "q_cmd": self.q_cmd.tolist(), "q_fb": self.q_fb.tolist(), "h_meas": cs.h_meas.tolist(),
             "h_int_des": cs.h_int_des.tolist(), "h_int": out.h_int_obj.tolist(),
