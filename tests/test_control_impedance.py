@@ -11,6 +11,7 @@ from weldctl.control.impedance import (
     coordination_step,
     impedance_step,
     sigma_bound,
+    soft_saturate,
 )
 from weldctl.errors import ConfigError
 
@@ -394,3 +395,122 @@ def test_coordination_gains_need_one_cycle_time():
                            max_correction=0.01, max_integral=20.0, where="control.inner")
     with pytest.raises(ConfigError, match="control.inner.lambda_s = 0.004 must equal"):
         CoordinationGains(outer=outer, inner=inner)
+
+
+# --- soft clamp and the wrench filter ------------------------------------------------------------------
+
+
+def test_soft_saturate_is_c2_odd_monotone_and_reaches_its_limit():
+    g = make_gains(max_correction=[0.01, 0.002, 0.05, 1, 1, 1])
+    for a in range(3):
+        knee, end, inv_w, lim = g.sat_knee[a], g.sat_end[a], g.sat_inv_w[a], g.max_correction[a]
+        assert knee < lim < end and knee + 0.5 * (end - knee) == pytest.approx(lim, rel=1e-15)
+        x = np.linspace(-1.5 * end, 1.5 * end, 200001)
+        y = soft_saturate(x, knee, end, inv_w, lim)
+        assert np.all(np.abs(y) <= lim) and np.all(np.diff(y) >= 0.0)
+        np.testing.assert_array_equal(y, -soft_saturate(-x, knee, end, inv_w, lim))
+        inside = np.abs(x) <= knee
+        np.testing.assert_array_equal(y[inside], x[inside])
+        assert np.all(np.abs(y[np.abs(x) >= end]) == lim)
+        # slope and curvature continuous: finite differences across the knee and the end stay O(h)
+        h = x[1] - x[0]
+        slope = np.diff(y) / h
+        curv = np.diff(slope) / h
+        assert np.abs(np.diff(slope)).max() < 5.0 * h / (end - knee)
+        assert np.abs(np.diff(curv)).max() < 50.0 * h / (end - knee) ** 2
+        assert slope.max() <= 1.0 + 1e-9 and np.abs(curv).max() <= 1.5 / (end - knee) * (1 + 1e-6)
+    # no clamp: the identity
+    g = make_gains()
+    x = np.array([-1e9, -1.0, 0.0, 3.0])
+    np.testing.assert_array_equal(soft_saturate(x, g.sat_knee[0], g.sat_end[0], g.sat_inv_w[0], np.inf), x)
+
+
+def test_a_correction_running_into_the_clamp_keeps_a_small_jerk():
+    """A hard clamp stops a correction moving at v in one cycle: a jerk of v/dt^2. The soft clamp's is far
+    below, and the internal x stops at the end of the knee (no wind-up) while e sits on the limit."""
+    g = make_gains(sigma=0.0, max_correction=0.01)
+    s = ImpedanceState()
+    e = np.empty(600)
+    for k in range(600):
+        e[k] = impedance_step(g, s, np.full(6, 1.0), "constant")[0]
+    v = 1.0 / 65.0  # the steady rate eps / B
+    jerk = np.abs(np.diff(e, 3)) / LAMBDA_S**3
+    assert e[-1] == 0.01 and s.x[0] == g.sat_end[0] and s.v[0] == 0.0
+    hard = v / LAMBDA_S**2
+    assert jerk[50:].max() < 0.01 * hard, (jerk[50:].max(), hard)
+
+
+def _closed_loop_radius(sigma, B, k_e, corner_hz=None):
+    """Spectral radius of one compliant axis pressing on a spring k_e (the force read in cycle k from the
+    correction written in cycle k-1), through the wrench filter at corner_hz (None: unfiltered). The map is
+    built from the real impedance_step (linear without clamps) and the filter's difference equation; sigma
+    is set on the derived coefficient so values at and above the bound can be probed."""
+    from weldctl.control.cycle import lowpass_coefficients
+
+    g = make_gains(sigma=0.0, B=B)
+    object.__setattr__(g, "sigma_over_B", np.where(g.rigid, 0.0, sigma / B))
+    p, gf = lowpass_coefficients(corner_hz, LAMBDA_S, "x") if corner_hz else (0.0, 0.0)
+    n = 6 if corner_hz else 4
+    A = np.empty((n, n))
+    for col in range(n):
+        z = np.eye(n)[col]
+        s = ImpedanceState()
+        s.Phi[0], s.v[0], s.x[0], s.e[0], s.eps_prev[0] = z[0], z[1], z[2], z[2], z[3]
+        h = k_e * s.e[0]
+        if corner_hz:
+            y = p * z[4] + gf * (h + z[5])
+            eps = -y
+        else:
+            eps = -h
+        impedance_step(g, s, np.r_[eps, 0.0, 0.0, 0.0, 0.0, 0.0], "adaptive")
+        A[:, col] = [s.Phi[0], s.v[0], s.x[0], s.eps_prev[0]] + ([y, h] if corner_hz else [])
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def _largest_stable_sigma(B, k_e, corner_hz):
+    lo, hi = 1e-4, 1.0
+    assert _closed_loop_radius(lo, B, k_e, corner_hz) < 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _closed_loop_radius(mid, B, k_e, corner_hz) < 1.0 else (lo, mid)
+    return lo
+
+
+K_CELL = 1.0 / (1e-4 + 1e-4 + 1e-5)  # the paper cell's two wrists (1e4 N/m) and the contact (1e5) in series
+
+
+@pytest.mark.parametrize("B,sigma_paper", [(65.0, 0.01), (90.0, 0.1)])  # outer, inner (scenario "paper")
+def test_the_wrench_filter_keeps_the_loops_stable_well_inside_the_bound(B, sigma_paper):
+    """The SPEC bound belongs to the unfiltered law. With the 40 Hz filter (5x the cell's loop crossover,
+    ~8 Hz) the stable range at the cell's stiffness shrinks, but by under a quarter: the bound stays the
+    relevant one there, and the configured sigmas (0.01 outer, 0.1 inner) keep a margin of 2x or more. In
+    stiff environments it is not: the filter's lag cuts the loop's stiffness limit from 1.6e5 N/m (SPEC 6)
+    to ~2e4 N/m, as an 8 ms servo lag does, still 4x the cell's grasp stiffness."""
+    bound = LAMBDA_S * B / (1.0 + LAMBDA_S * B)
+    exact = 1.0 - np.exp(-LAMBDA_S * B)  # the unfiltered loop's exact limit (any k_e)
+    assert _largest_stable_sigma(B, K_CELL, None) == pytest.approx(exact, abs=2e-3)
+    filtered = _largest_stable_sigma(B, K_CELL, 40.0)
+    assert 0.75 * bound < filtered < exact
+    assert sigma_paper < 0.5 * filtered
+    # the stiffness limit at a small sigma, filtered: above 4x the cell's
+    assert _closed_loop_radius(1e-3, B, 4.0 * K_CELL, 40.0) < 1.0
+    assert _closed_loop_radius(1e-3, B, 1.2e5, None) < 1.0 and _closed_loop_radius(1e-3, B, 1.2e5, 40.0) > 1.0
+    # ...and the eigenvalues tell the truth: the time-domain loop settles just inside, diverges just outside
+    from weldctl.control.cycle import lowpass_coefficients
+
+    p, gf = lowpass_coefficients(40.0, LAMBDA_S, "x")
+    for sigma, diverges in ((0.9 * filtered, False), (min(1.15 * filtered, 0.99 * exact), True)):
+        g = make_gains(sigma=0.0, B=B)
+        object.__setattr__(g, "sigma_over_B", np.where(g.rigid, 0.0, sigma / B))
+        s = ImpedanceState()
+        y = x_prev = 0.0
+        eps = np.zeros(6)
+        force = np.empty(20000)
+        for k in range(force.size):
+            h = K_CELL * s.e[0]
+            y, x_prev = p * y + gf * (h + x_prev), h
+            force[k] = h
+            eps[0] = 15.0 - y
+            impedance_step(g, s, eps, "adaptive")
+        tail = np.max(np.abs(force[-500:] - 15.0))
+        assert (tail > 15.0) if diverges else (tail < 1e-3), (sigma, tail)

@@ -66,6 +66,31 @@ class RefState:
         self.q_plan_now = self.q_target.copy()
         self.q_plan_prev = self.q_target.copy()
         self.fallback = 0
+        # the filters: the wrench filter's output and last input, the two deflection stages (output, last input)
+        self.primed = False
+        self.h_filt = np.zeros(12)
+        self.h_filt_in = np.zeros(12)
+        self.defl = np.zeros((2, 2, 3))
+
+
+def ref_lowpass(p, g, y, x_prev, x):
+    """The bilinear first-order stage y = p y + g (x + x_prev), written out as the filter's difference
+    equation (independently of the kernel's code); updates y and x_prev in place."""
+    y[:] = p * y + g * (x + x_prev)
+    x_prev[:] = x
+
+
+def test_lowpass_coefficients_match_scipy_butterworth():
+    from scipy import signal
+
+    from weldctl.control.cycle import lowpass_coefficients
+
+    for fc in (0.5, 5.0, 40.0, 90.0):
+        p, g = lowpass_coefficients(fc, 0.005, "x")
+        b, a = signal.butter(1, fc, fs=200.0)
+        np.testing.assert_allclose([g, g, -p], [b[0], b[1], a[1]], rtol=1e-12)
+    with pytest.raises(Exception, match="Nyquist"):
+        lowpass_coefficients(100.0, 0.005, "control.wrench_filter_hz")
 
 
 def ref_estimate(c: Controller, s: RefState, inp: CycleInputs) -> None:
@@ -99,12 +124,26 @@ def ref_plan_at(c: Controller, s: RefState, k_frac: float) -> None:
     s.q_plan_now[:] = (c.q_plan[k1] - c.q_plan[k0]) * f + c.q_plan[k0]
 
 
+def ref_filter(c: Controller, s: RefState) -> None:
+    if not s.primed:
+        s.h_filt[:] = s.h_meas
+        s.h_filt_in[:] = s.h_meas
+        s.primed = True
+    else:
+        ref_lowpass(*c.wrench_filter, s.h_filt, s.h_filt_in, s.h_meas)
+    x = s.h_meas[0:3].copy()
+    for stage in range(2):
+        ref_lowpass(*c.deflection_filter, s.defl[stage, 0], s.defl[stage, 1], x)
+        x = s.defl[stage, 0].copy()
+
+
 def ref_update(c: Controller, s: RefState) -> None:
+    ref_filter(c, s)
     if s.phase != s.prev_phase:
         if s.phase == ENGAGING:
             out = s.coord.out
             s.coord.grasp.update(c.r1, c.r2)
-            split_into(s.coord.grasp, s.h_meas, out.h_ext_obj, out.h_E, out.h_I, out.h_int_obj)
+            split_into(s.coord.grasp, s.h_filt, out.h_ext_obj, out.h_E, out.h_I, out.h_int_obj)
             s.h_int_start[:] = out.h_int_obj
         elif s.phase == STOPPING:
             s.h_int_stop0[:] = s.h_int_des
@@ -134,7 +173,7 @@ def ref_update(c: Controller, s: RefState) -> None:
     if s.phase == STOPPING and s.blind:
         out = s.coord.out
     else:
-        out = coordination_step(c.gains, s.coord, s.h_meas, c.r1, c.r2, s.h_ext_des, s.h_int_des, mode,
+        out = coordination_step(c.gains, s.coord, s.h_filt, c.r1, c.r2, s.h_ext_des, s.h_int_des, mode,
                                 s.contact_ok)
     T = s.T_obj_cmd
     T[:] = c.T_obj_world[k] if s.phase != STOPPING else s.T_obj_plan
@@ -146,7 +185,7 @@ def ref_update(c: Controller, s: RefState) -> None:
         G[:] = T @ c.T_tcp_obj[i]
         G[:3, 3] += T[:3, :3] @ corr[:3]
     s.T_obj_held[:] = T
-    s.T_obj_held[:3, 3] += T[:3, :3] @ (out.corr_r1[:3] - s.h_meas[0:3] * c.grasp_compliance_obj)
+    s.T_obj_held[:3, 3] += T[:3, :3] @ (out.corr_r1[:3] - s.defl[1, 0] * c.grasp_compliance_obj)
     s.T_tcp_cmd[2] = s.T_obj_held @ (c.T_torch_obj[k] if s.phase != STOPPING else s.T_torch_plan)
 
 
@@ -172,7 +211,7 @@ def ref_solve(c: Controller, s: RefState) -> None:
         T_now = model.fk_flange(q) @ c.kin.T_tcp_flange[i]
         for _ in range(K.IK_ITERATIONS):
             dx = _twist(T_goal, T_now)
-            if abs(dx).max() < K.IK_TOLERANCE:
+            if abs(dx).max() < K.IK_CONVERGED:
                 break
             q += c.J_inv[i, k] @ dx
             T_now = model.fk_flange(q) @ c.kin.T_tcp_flange[i]
@@ -188,9 +227,10 @@ def _compare(s, r, where):
     pairs = [("h_meas", s.h_meas, r.h_meas), ("h_int_des", s.h_int_des, r.h_int_des),
              ("h_ext_des", s.h_ext_des, r.h_ext_des), ("T_obj_cmd", s.T_obj_cmd, r.T_obj_cmd),
              ("T_obj_held", s.T_obj_held, r.T_obj_held), ("T_tcp_cmd", s.T_tcp_cmd, r.T_tcp_cmd),
-             ("q_target", s.q_target, r.q_target), ("h_int_start", s.h_int_start, r.h_int_start)]
+             ("q_target", s.q_target, r.q_target), ("h_int_start", s.h_int_start, r.h_int_start),
+             ("h_filt", s.h_filt, r.h_filt), ("h_defl", s.h_defl, r.defl[1, 0])]
     for loop in ("outer", "inner"):
-        for name in ("Phi", "v", "e", "eps_prev"):
+        for name in ("Phi", "v", "e", "eps_prev", "x"):
             pairs.append((f"{loop}.{name}", getattr(getattr(s.coord, loop), name),
                           getattr(getattr(r.coord, loop), name)))
     for name in ("corr_obj", "corr_r1", "corr_r2", "h_ext_obj", "h_E", "h_I", "h_int_obj", "eps_E", "eps_I"):
@@ -324,10 +364,11 @@ def test_torch_error_matches_the_numpy_formula(ctrl):
     for _ in range(50):
         s.k = int(rng.integers(0, ctrl.n_samples))
         s.h_meas[:] = rng.normal(0.0, 10.0, 12)
+        s.h_defl[:] = rng.normal(0.0, 10.0, 3)  # the filtered force the deflection is formed from
         q = ctrl.q_plan[s.k] + rng.normal(0.0, 1e-3, 18)
         T1 = kin.T_base_world[0] @ kin.models[0].fk_flange(q[0:6]) @ kin.T_tcp_flange[0]
         T_obj = T1 @ np.linalg.inv(ctrl.T_tcp_obj[0])
-        p_obj = T_obj[:3, 3] - T_obj[:3, :3] @ (s.h_meas[0:3] * ctrl.grasp_compliance_obj)
+        p_obj = T_obj[:3, 3] - T_obj[:3, :3] @ (s.h_defl * ctrl.grasp_compliance_obj)
         p_want = T_obj[:3, :3] @ ctrl.T_torch_obj[s.k][:3, 3] + p_obj
         T3 = kin.T_base_world[2] @ kin.models[2].fk_flange(q[12:18]) @ kin.T_tcp_flange[2]
         assert ctrl.torch_error_fb_m(s, q) == pytest.approx(np.linalg.norm(T3[:3, 3] - p_want), abs=1e-12)
@@ -340,7 +381,7 @@ def test_gains_and_gravity_set_later_reach_the_kernels(ctrl):
     try:
         g = old_gains.inner
         ctrl.gains = replace(old_gains, inner=replace(g, sigma=0.5 * g.sigma))
-        at = K.C_GAIN + 42 + K.GAIN_SOB
+        at = K.C_GAIN + K.GAIN_STRIDE + K.GAIN_SOB
         assert np.array_equal(ctrl._C[at:at + 6], ctrl.gains.inner.sigma_over_B)
         zero = GravityModel(np.zeros(3), np.zeros(3), np.zeros(3), 0.0, np.zeros(3), 0.0, 0.0, 1.0)
         ctrl.set_gravity((zero, zero))
@@ -469,6 +510,7 @@ def test_interpolate_counts_limited_axes_and_keeps_the_command_state(ctrl, facto
         a_prev, v_prev = acc, v
     assert np.array_equal(np.delete(s.q_cmd, 3), np.delete(q0, 3))
     assert s.q_cmd[3] == s.q_target[3] and s.limited_axes == 0
+    ctrl.set_jerk_factor(ctrl.cell.safety.command_jerk_factor)  # the default, for the module's other tests
 
 
 def test_a_far_goal_falls_back_to_the_analytic_ik(ctrl):

@@ -71,6 +71,58 @@ def test_the_whole_seam_is_welded_and_the_phases_follow_in_order(runs):
     assert abs(weld[0]["h_int_true"][2] - 15.0) < 0.5
 
 
+JERK_PHASES = ("engaging", "welding", "releasing")
+
+
+def _command_jerk_ratio(records, cell):
+    """|finite-difference jerk of q_cmd| / jerk_max per cycle and axis, over windows inside engage..release."""
+    jerk_max = np.concatenate([np.array(r.joints.jerk_max_rad_s3) for r in cell.robots])
+    q = np.array([r["q_cmd"] for r in records])
+    inside = np.isin(np.array([r["state"] for r in records]), JERK_PHASES)
+    window = inside[:-3] & inside[3:]
+    return np.abs(np.diff(q, 3, axis=0))[window] / 0.005**3 / jerk_max
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "constant"])
+def test_the_commanded_joints_keep_the_robots_own_jerk_limit(runs, mode):
+    """The targets themselves are jerk-feasible: the default interpolator (at the command monitor's looser
+    limit) passes them through, and their jerk stays well inside every axis's own jerk_max."""
+    ratio = _command_jerk_ratio(runs[mode].records, load_scenario("paper").cell)
+    assert len(ratio) > 6000
+    assert ratio.max() <= 0.8, np.unravel_index(ratio.argmax(), ratio.shape)
+
+
+def test_at_the_robots_own_jerk_limit_the_weld_is_unchanged(planned, runs, monkeypatch):
+    """With the interpolator at jerk factor 1 the weld passes through it (no axis limited while welding),
+    the command is within jerk_max through engage, weld and release, and the figures stay."""
+    import weldctl.runtime.lockstep as lockstep
+    from weldctl.control.cycle import WELDING, Controller
+
+    limited = []
+
+    class AtOwnLimit(Controller):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.set_jerk_factor(1.0)
+
+        def step(self, s, inp):
+            q = super().step(s, inp)
+            if s.phase == WELDING:
+                limited.append(s.limited_axes)
+            return q
+
+    monkeypatch.setattr(lockstep, "Controller", AtOwnLimit)
+    planner, plan = planned
+    run = run_lockstep(load_scenario("paper", control_mode="adaptive"), plan, planner)
+    assert len(limited) > 6000 and max(limited) == 0
+    assert _command_jerk_ratio(run.records, load_scenario("paper").cell).max() <= 1.0 + 1e-9
+    s, ref = run.summary, runs["adaptive"].summary
+    assert s["rms_internal_force_error_n"] <= 0.3 * runs["constant"].summary["rms_internal_force_error_n"]
+    assert s["max_torch_error_m"] <= 0.5e-3
+    for key in ("rms_internal_force_error_n", "max_internal_force_error_n", "max_torch_error_m"):
+        assert s[key] == pytest.approx(ref[key], rel=0.05), key
+
+
 def test_same_seed_same_telemetry_except_wall_clock(planned, runs):
     planner, plan = planned
     again = run_lockstep(load_scenario("paper", control_mode="adaptive"), plan, planner)

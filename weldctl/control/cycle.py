@@ -52,6 +52,18 @@ def loop_gains(cell: Cell) -> CoordinationGains:
     return CoordinationGains(outer=g(c.outer, "control.outer"), inner=g(c.inner, "control.inner"))
 
 
+def lowpass_coefficients(corner_hz: float, period_s: float, where: str) -> np.ndarray:
+    """(p, g) of the bilinear (Tustin, pre-warped) first-order low-pass y_k = p y_k-1 + g (x_k + x_k-1):
+    unit gain at DC, -3 dB at corner_hz, a zero at the Nyquist frequency (where the finite-difference jerk
+    of white noise has most of its power). Raises ConfigError at or above Nyquist."""
+    nyquist_hz = 0.5 / period_s
+    if not 0.0 < corner_hz < nyquist_hz:
+        raise ConfigError(f"{where} = {corner_hz} Hz must be below the controller's Nyquist frequency "
+                          f"{nyquist_hz:g} Hz")
+    w = np.tan(np.pi * corner_hz * period_s)
+    return np.array([(1.0 - w) / (1.0 + w), w / (1.0 + w)])
+
+
 def feedforward_obj(T_m_w: np.ndarray, com_m: np.ndarray, mass_kg: float, I_com: np.ndarray,
                     period_s: float) -> np.ndarray:
     """Eq. 13 along the planned motion, in frame m: (N, 6) desired resultant at the centre of mass."""
@@ -119,9 +131,9 @@ class CycleState:
             v = S[at:at + n]
             return v if shape is None else v.reshape(shape)
 
-        loops = [ImpedanceState(**{name: view(K.S_LOOP + 24 * l_ + off, 6) for name, off in
+        loops = [ImpedanceState(**{name: view(K.S_LOOP + K.LOOP_SIZE * l_ + off, 6) for name, off in
                                    (("Phi", K.LOOP_PHI), ("v", K.LOOP_V), ("e", K.LOOP_E),
-                                    ("eps_prev", K.LOOP_EPS))}) for l_ in range(2)]
+                                    ("eps_prev", K.LOOP_EPS), ("x", K.LOOP_X))}) for l_ in range(2)]
         out = CoordinationOutput(corr_obj=loops[0].e, corr_r1=view(K.S_CORR_R1, 6), corr_r2=view(K.S_CORR_R2, 6),
                                  h_ext_obj=view(K.S_H_EXT_OBJ, 6), h_E=view(K.S_H_E, 12), h_I=view(K.S_H_I, 12),
                                  h_int_obj=view(K.S_H_INT_OBJ, 6), eps_E=view(K.S_EPS_E, 6),
@@ -138,6 +150,8 @@ class CycleState:
         view(K.S_PL_PREV, 18)[:] = q_start
         view(K.S_Q_LAST, 18)[:] = q_start
         self.h_meas = view(K.S_H_MEAS, 12)   # robot-on-object at the grasps, frame m
+        self.h_filt = view(K.S_H_FILT, 12)   # the same low-passed: what the force loops see
+        self.h_defl = view(K.S_DEFL + 6, 3)  # robot 1's force behind the torch's grasp-deflection term
         self.h_int_des = view(K.S_H_INT_DES, 6)
         self.h_ext_des = view(K.S_H_EXT_DES, 6)
         self.contact_ok = True
@@ -216,12 +230,43 @@ class Controller:
         self.ramp_step_release = self.period_s / cell.control.release_ramp_s
         self._T_obj_tcp1 = inv_T(self.T_tcp_obj[0])
         self.jerk_max = lim("jerk_max_rad_s3")
+        # What feeds the targets is low-passed, so that the commanded joints are jerk-limited at the robots' own
+        # limits without a guard that lags the force loop (a lag inside the loop rings it up):
+        # * the wrenches the force loops see (s.h_filt): the loops are M v' + B v = eps, e = integral of v,
+        #   against the grasp stiffness k_e ~ 1 / (2 x grasp compliance) = 5e3 N/m: loop gain k_e/(s (M s + B)),
+        #   crossover ~50 rad/s (8 Hz), the pole B/M = 65..90 rad/s (10..14 Hz). Raw, the 0.02 N sensor noise
+        #   reaches the targets at ~0.6 jerk_max (p99) with 5 ms finite differences, dominated by frequencies
+        #   near Nyquist (100 Hz). A first-order bilinear stage at wrench_filter_hz = 40 Hz (3x the loop pole,
+        #   5x the crossover) cuts that jerk by ~3x (its zero sits at Nyquist) and costs ~8 deg of phase at the
+        #   crossover, of a margin of ~40 deg left by the sample delay and the servo lag.
+        #   Stability: the bound sigma < lambda B / (M + lambda B) (SPEC 6) is the unfiltered law's (its exact
+        #   limit 1 - exp(-lambda B / M) holds for any stiffness). A unit-DC low-pass adds phase lag
+        #   ~ f_crossover / f_corner at the crossover, so it stays harmless only while the corner is well above
+        #   the crossover, i.e. in a soft environment. At the cell's grasp stiffness (wrists and contact in series,
+        #   ~4.8e3 N/m) the closed discrete loop (one-sample delay) stays stable up to sigma = 0.19 (outer,
+        #   B = 65) and 0.26 (inner, B = 90), 0.78..0.83 of the bound, twice the configured 0.01 / 0.1; its
+        #   stiffness limit falls from 1.6e5 N/m to ~2e4 N/m (as an 8 ms servo lag does, SPEC 6), still 4x the
+        #   cell's. So the bound stays necessary but is no longer sufficient near it, nor for stiff grasps:
+        #   test_control_impedance.py shows this by eigenvalues and in the time domain.
+        # * the torch's grasp-deflection term (robot 1's force x compliance): outside the force loops (only the
+        #   welder follows it), so it can be smoothed much harder: two stages at deflection_filter_hz = 5 Hz
+        #   (~-3 dB at 3.2 Hz). The deflection it follows moves at the disturbance's 0.3..0.5 Hz by ~25 um,
+        #   where the lag is ~0.1 rad (~3 um); raw, its 2 um of noise put up to ~10x jerk_max on the welder.
+        c = cell.control
+        self.wrench_filter = lowpass_coefficients(c.wrench_filter_hz, self.period_s, "control.wrench_filter_hz")
+        self.deflection_filter = lowpass_coefficients(c.deflection_filter_hz, self.period_s,
+                                                      "control.deflection_filter_hz")
         # The interpolator's jerk limit: jerk_factor x the robots' jerk_max, by default the command monitor's
-        # (safety.command_jerk_factor). At 1 (the robots' own limit) the weld's targets are not jerk-feasible:
-        # sensor noise through the corrections has a finite-difference jerk above jerk_max on most cycles (up to
-        # ~10x on the welder), and a correction reaching its clamp stops with an acceleration step; the
-        # jerk-limited guard then lags the force loop, which rings up (the torch monitor trips on a drifting
-        # sensor before the cross-check does). See kernels.interpolate_axis.
+        # (safety.command_jerk_factor). The weld's targets themselves are jerk-feasible at the robots' own limit
+        # (factor 1): what feeds them is smooth (the filtered wrenches and deflection above, the loops' C2 soft
+        # clamp, impedance.soft_saturate, and the differential IK converged far below the jerk's resolution,
+        # kernels.IK_CONVERGED), so through engage, weld and release they pass the guard unchanged with their
+        # jerk at <= ~0.5 jerk_max (unfiltered, sensor noise put them above jerk_max on ~93 % of the cycles, up
+        # to ~10x on the welder). What still keeps the default off 1 is a fault: a sensor drifting at 200 N/s
+        # drives the loops into their correction clamp at ~0.26 m/s, the per-axis guard then limits the robots
+        # differently (their jerk limits differ) and the torch leaves the seam (2 mm, the torch monitor trips
+        # before the cross-check; tests/test_safety_lockstep.py). A Cartesian jerk limit on the corrections,
+        # the same for every robot, would close that. See kernels.interpolate_axis.
         self.jerk_factor = float(cell.safety.command_jerk_factor if jerk_factor is None else jerk_factor)
         self.jerk_cmd_max = self.jerk_max * self.jerk_factor
         self._pack()
@@ -264,6 +309,8 @@ class Controller:
         C[K.C_RAMP_ENGAGE] = self.ramp_step_engage
         C[K.C_RAMP_RELEASE] = self.ramp_step_release
         C[K.C_T_OBJ_TCP1:K.C_T_OBJ_TCP1 + 16] = self._T_obj_tcp1.reshape(-1)
+        C[K.C_WF:K.C_WF + 2] = self.wrench_filter
+        C[K.C_DF:K.C_DF + 2] = self.deflection_filter
         self._C = C
         self._pack_gains()
         self._pack_gravity()
@@ -290,10 +337,11 @@ class Controller:
         if C is None:
             return
         for l_, g in enumerate((self._gains.outer, self._gains.inner)):
-            at = K.C_GAIN + 42 * l_
+            at = K.C_GAIN + K.GAIN_STRIDE * l_
             for off, arr in ((K.GAIN_A, g.a), (K.GAIN_ZOH, g.zoh_gain), (K.GAIN_SOB, g.sigma_over_B),
                              (K.GAIN_PHIMAX, g.phi_max), (K.GAIN_RIGID, g.rigid), (K.GAIN_B, g.B),
-                             (K.GAIN_MAXC, g.max_correction)):
+                             (K.GAIN_MAXC, g.max_correction), (K.GAIN_KNEE, g.sat_knee),
+                             (K.GAIN_END, g.sat_end), (K.GAIN_INVW, g.sat_inv_w)):
                 C[at + off:at + off + 6] = arr
         C[K.C_LAMBDA] = self._gains.outer.lambda_s
 
@@ -463,7 +511,8 @@ class Controller:
 
     def torch_error_fb_m(self, s: CycleState, q_fb_rad: np.ndarray) -> float:
         """Torch distance from the seam from FEEDBACK: the welder's actual TCP against the seam point of the
-        object where robot 1's actual TCP holds it (minus the wrist deflection its sensor measures).
+        object where robot 1's actual TCP holds it (minus the wrist deflection its sensor measures, filtered
+        as the command follows it: s.h_defl).
 
         It sees the welder lagging, an IK failure or a wrong command; it cannot see a base calibration error,
         which only a seam sensor would. Real-time safe (two compiled FKs).

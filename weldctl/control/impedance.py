@@ -16,11 +16,37 @@ from weldctl.errors import ConfigError
 #   u_k     = eps_k + B Phi_k
 #   a       = exp(-lambda B / M)   (a = 0 for M = 0)
 #   v_{k+1} = a v_k + (1 - a) u_k / B            exact zero-order hold of M v' + B v = u
-#   e_{k+1} = e_k + lambda v_{k+1}               semi-implicit (averaging v destabilises it)
+#   x_{k+1} = x_k + lambda v_{k+1}               semi-implicit (averaging v destabilises it)
+#   e_{k+1} = soft_saturate(x_{k+1})             the commanded correction, |e| <= max_correction
 # An axis with M = B = 0 is rigid (pure position control on that axis).
+#
+# Why a soft clamp: a hard clamp on e (with v zeroed) stops a moving correction in one cycle, a step in its
+# acceleration whose finite-difference jerk is v/dt^2 (1 mm/s -> 40 m/s^3, half the robots' joint jerk limit
+# at a 1 m lever, and the paper's outer loop rides its 10 mm clamp under the disturbance). soft_saturate is
+# the identity up to SOFT_KNEE max_correction, then its slope falls as 1 - smoothstep to 0, reaching
+# max_correction exactly at the end of the knee, (2 - SOFT_KNEE) max_correction: C2 (slope and curvature
+# continuous), so e's jerk stays of the order of x's. The internal x is hard-clamped at that end (v zeroed
+# there, no wind-up), where the soft clamp is flat to second order, so the hard stop does not reach e.
 
 MODES = ("adaptive", "constant", "none")
 N_AXES = 6
+# Where the soft clamp leaves the identity, as a fraction of max_correction (see the note above): the
+# correction is exact up to 80 % of its limit, and x travels at most 20 % past the limit before the hard stop.
+SOFT_KNEE = 0.8
+
+
+def soft_saturate(x, knee, end, inv_w, limit) -> np.ndarray:
+    """The C2 soft clamp (numpy, elementwise): x for |x| <= knee, sign(x) limit for |x| >= end, between them
+    knee + w (t - t^3 + t^4/2), t = (|x| - knee) inv_w, w = end - knee = 1/inv_w: slope 1 - smoothstep(t),
+    so 1 at the knee and 0 at the end with zero curvature at both. limit must be knee + w/2. inf knee (no
+    clamp): the identity. The same operations as kernels.soft_saturate."""
+    x = np.asarray(x, dtype=float)
+    ax = np.abs(x)
+    with np.errstate(invalid="ignore"):
+        t = (ax - knee) * inv_w
+        mid = knee + (end - knee) * (t - t * t * t + 0.5 * t * t * t * t)
+    y = np.where(ax >= end, limit, mid)
+    return np.where(ax <= knee, x, np.where(x > 0.0, y, -y))
 
 
 def sigma_bound(M, B, lambda_s: float) -> np.ndarray:
@@ -65,6 +91,9 @@ class ImpedanceGains:
     sigma_over_B: np.ndarray = field(init=False, repr=False)
     phi_max: np.ndarray = field(init=False, repr=False)
     rigid: np.ndarray = field(init=False, repr=False)
+    sat_knee: np.ndarray = field(init=False, repr=False)    # soft clamp (see soft_saturate)
+    sat_end: np.ndarray = field(init=False, repr=False)
+    sat_inv_w: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         w = self.where
@@ -82,8 +111,15 @@ class ImpedanceGains:
         zoh = np.where(rigid, 0.0, (1.0 - a) / safe_B)
         s_over_b = np.where(rigid, 0.0, self.sigma / safe_B)
         phi_max = np.where(rigid, 0.0, self.max_integral / safe_B)
+        mc = self.max_correction
+        finite = np.isfinite(mc)
+        mc_f = np.where(finite, mc, 1.0)
+        knee = np.where(finite, SOFT_KNEE * mc_f, np.inf)
+        end = np.where(finite, (2.0 - SOFT_KNEE) * mc_f, np.inf)
+        inv_w = np.where(finite, 1.0 / ((2.0 - SOFT_KNEE) * mc_f - SOFT_KNEE * mc_f), 0.0)
         for name, arr in (("a", a), ("zoh_gain", zoh), ("sigma_over_B", s_over_b),
-                          ("phi_max", phi_max), ("rigid", rigid)):
+                          ("phi_max", phi_max), ("rigid", rigid), ("sat_knee", knee), ("sat_end", end),
+                          ("sat_inv_w", inv_w)):
             arr.flags.writeable = False
             set_(name, arr)
 
@@ -120,12 +156,15 @@ class ImpedanceGains:
 
 @dataclass(eq=False)
 class ImpedanceState:
-    """Mutable per-axis filter state of one loop, preallocated; the step updates it in place."""
+    """Mutable per-axis filter state of one loop, preallocated; the step updates it in place.
+
+    x is the integrated correction, e = soft_saturate(x) the one commanded."""
 
     Phi: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES))
     v: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES))
     e: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES))
     eps_prev: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES))
+    x: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES))
     _tmp: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES), repr=False)
     _mask: np.ndarray = field(default_factory=lambda: np.zeros(N_AXES, dtype=bool), repr=False)
 
@@ -135,6 +174,7 @@ class ImpedanceState:
         self.v.fill(0.0)
         self.e.fill(0.0)
         self.eps_prev.fill(0.0)
+        self.x.fill(0.0)
 
 
 def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str = "adaptive",
@@ -145,8 +185,10 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     runs SPEC 6; "constant" is the same law with sigma = 0 and no integral term (Phi held at 0); "none" is
     pure position control (the whole state is zeroed, e = 0). While contact_ok is False, Phi is frozen and
     the stored error is dropped, so the lost-contact error never enters the integral. |B Phi| is clamped to
-    max_integral and |e| to max_correction (the rate v is zeroed on an axis that hits the clamp, so it does
-    not wind up). Real-time safe: no allocation, no I/O. `mode` is validated (ConfigError) before any update.
+    max_integral; |e| is softly clamped to max_correction (soft_saturate of the integrated x, which is
+    hard-clamped, its rate v zeroed, where the soft clamp is flat: no wind-up). No I/O; the soft clamp's
+    numpy form allocates (the cycle runs kernels._impedance). `mode` is validated (ConfigError) before any
+    update.
     """
     s = state
     g = gains
@@ -170,12 +212,15 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     s.v *= g.a
     s.v += tmp
     np.multiply(s.v, g.lambda_s, out=tmp)
-    s.e += tmp
-    np.abs(s.e, out=tmp)
-    np.greater(tmp, g.max_correction, out=s._mask)
-    np.clip(s.e, -g.max_correction, g.max_correction, out=s.e)
+    s.x += tmp
+    np.abs(s.x, out=tmp)
+    np.greater(tmp, g.sat_end, out=s._mask)
+    np.clip(s.x, -g.sat_end, g.sat_end, out=s.x)
     np.copyto(s.v, 0.0, where=s._mask)
+    # (soft_saturate allocates: this numpy step is the reference and test path; the cycle runs the kernel)
+    np.copyto(s.e, soft_saturate(s.x, g.sat_knee, g.sat_end, g.sat_inv_w, g.max_correction))
     # Rigid axes stay exactly zero even if a caller feeds NaN/inf errors on them.
+    np.copyto(s.x, 0.0, where=g.rigid)
     np.copyto(s.e, 0.0, where=g.rigid)
     np.copyto(s.v, 0.0, where=g.rigid)
     if contact_ok:

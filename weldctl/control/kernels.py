@@ -29,6 +29,11 @@ CONTACT_FRACTION = 0.1
 CONTACT_MIN_N = 2.0
 IK_ITERATIONS = 4
 IK_TOLERANCE = 1e-6
+# The differential IK iterates until this (m and rad), and accepts IK_TOLERANCE after IK_ITERATIONS steps. Its
+# residual is noise in the joint targets: stopping at 1e-6 left residuals of ~1e-6 rad that alternate sign
+# from cycle to cycle (the quasi-Newton step with the plan's Jacobian overshoots near the wrist), a finite-
+# difference jerk of up to 8e-6 / dt^3 = 64 rad/s^3 (~jerk_max on the welder); 1e-9 leaves under 0.1 rad/s^3.
+IK_CONVERGED = 1e-9
 # The guard plans its approach with this fraction of the acceleration and jerk limits (see _guard).
 GUARD_MARGIN = 0.8
 
@@ -60,7 +65,8 @@ C_P_GRASP = _c.add(6)
 C_W = _c.add(72)            # grasp matrix W (6x12)
 C_WD = _c.add(72)           # W_dagger (12x6)
 C_VS = _c.add(72)           # V# (6x12)
-C_GAIN = _c.add(84)         # loop l (0 outer, 1 inner): a, zoh, sigma/B, phi_max, rigid, B, max_correction
+C_GAIN = _c.add(120)        # loop l (0 outer, 1 inner), GAIN_STRIDE l: a, zoh, sigma/B, phi_max, rigid, B,
+#                             max_correction, and the soft saturation's knee, end and 1/(end - knee) (impedance.py)
 C_LAMBDA = _c.add(1)
 C_T_TCP_OBJ = _c.add(32)    # robot 1 and 2 TCP in m
 C_COMPLIANCE = _c.add(3)
@@ -73,8 +79,12 @@ C_DT = _c.add(1)
 C_RAMP_ENGAGE = _c.add(1)
 C_RAMP_RELEASE = _c.add(1)
 C_T_OBJ_TCP1 = _c.add(16)
+C_WF = _c.add(2)            # the wrench filter (one bilinear first-order stage): pole p, input gain g
+C_DF = _c.add(2)            # the grasp-deflection filter (two such stages in cascade): p, g
 C_SIZE = _c.size
-GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC = (6 * i for i in range(7))
+GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW = (
+    6 * i for i in range(10))
+GAIN_STRIDE = 60
 
 # ---------------------------------------------------------------------------------------- plan P (rows)
 _p = _Layout()
@@ -97,7 +107,7 @@ S_H_EXT_DES = _s.add(6)
 S_H_INT_START = _s.add(6)
 S_H_INT_STOP0 = _s.add(6)
 S_H_INT_SAFE = _s.add(6)
-S_LOOP = _s.add(48)         # loop l: Phi, v, e, eps_prev (6 each), 24 l
+S_LOOP = _s.add(60)         # loop l: Phi, v, e, eps_prev, x (6 each), LOOP_SIZE l
 S_CORR_R1 = _s.add(6)
 S_CORR_R2 = _s.add(6)
 S_H_EXT_OBJ = _s.add(6)
@@ -126,12 +136,17 @@ SC_SE3 = S_SCRATCH + 100    # the part _se3_interp uses (its dst is S)
 S_RAMP = _s.add(1)
 S_STOP_T = _s.add(1)
 S_STOP_TT = _s.add(1)
+S_H_FILT = _s.add(12)       # h_meas low-passed (what the force loops see), robot-on-object, frame m
+S_H_FILT_IN = _s.add(12)    # the filter's last input (the bilinear stage's state)
+S_DEFL = _s.add(12)         # robot 1's force through the two deflection stages: y1, x1_prev, y2, x2_prev (3 each)
 S_SIZE = _s.size
-LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS = 0, 6, 12, 18
+LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS, LOOP_X = 0, 6, 12, 18, 24
+LOOP_SIZE = 30
 
 # ---------------------------------------------------------------------------------------- int state I
-I_PHASE, I_PREV_PHASE, I_K, I_K_SOLVED, I_IK_FAILURES, I_LIMITED, I_CONTACT_OK, I_BLIND, I_FALLBACK = range(9)
-I_SIZE = 9
+(I_PHASE, I_PREV_PHASE, I_K, I_K_SOLVED, I_IK_FAILURES, I_LIMITED, I_CONTACT_OK, I_BLIND, I_FALLBACK,
+ I_PRIMED) = range(10)
+I_SIZE = 10
 
 
 # ======================================================================================== small algebra
@@ -353,34 +368,81 @@ def estimate_kernel(C, S, ft, q_fb):
 
 # ======================================================================================== update
 @numba.njit(cache=True)
-def _split(C, S):
-    """split_into with the constant grasp matrices: h_ext_obj, h_E, h_I, h_int_obj from h_meas."""
+def _split(C, S, h_at):
+    """split_into with the constant grasp matrices: h_ext_obj, h_E, h_I, h_int_obj from S[h_at:+12]."""
     for r in range(6):
         acc = 0.0
         for c in range(12):
-            acc += C[C_W + 12 * r + c] * S[S_H_MEAS + c]
+            acc += C[C_W + 12 * r + c] * S[h_at + c]
         S[S_H_EXT_OBJ + r] = acc
     for r in range(12):
         acc = 0.0
         for c in range(6):
             acc += C[C_WD + 6 * r + c] * S[S_H_EXT_OBJ + c]
         S[S_H_E + r] = acc
-        S[S_H_I + r] = S[S_H_MEAS + r] - acc
+        S[S_H_I + r] = S[h_at + r] - acc
     for r in range(6):
         acc = 0.0
         for c in range(12):
-            acc += C[C_VS + 12 * r + c] * S[S_H_MEAS + c]
+            acc += C[C_VS + 12 * r + c] * S[h_at + c]
         S[S_H_INT_OBJ + r] = acc
 
 
 @numba.njit(cache=True)
+def soft_saturate(x, knee, end, inv_w, limit):
+    """The C2 soft clamp of impedance.soft_saturate: x below the knee, then slope 1 - smoothstep down to 0 at
+    `end`, where it reaches `limit` (knee + (end - knee) / 2) and stays."""
+    ax = abs(x)
+    if ax <= knee:
+        return x
+    y = limit
+    if ax < end:
+        t = (ax - knee) * inv_w
+        y = knee + (end - knee) * (t - t * t * t + 0.5 * t * t * t * t)
+    return y if x > 0.0 else -y
+
+
+@numba.njit(cache=True)
+def _lowpass_stage(S, y_at, x_prev_at, x, p, g):
+    """One bilinear first-order low-pass step y = p y + g (x + x_prev) (unit DC gain, zero at Nyquist);
+    returns y."""
+    y = p * S[y_at] + g * (x + S[x_prev_at])
+    S[y_at] = y
+    S[x_prev_at] = x
+    return y
+
+
+@numba.njit(cache=True)
+def filter_kernel(C, S, I):
+    """The wrench filter on h_meas (S_H_FILT) and the two deflection stages on robot 1's force (S_DEFL).
+
+    The wrench filter is primed with the first reading (I_PRIMED), so the loops start without a transient.
+    The deflection stages start from zero force (CycleState): the welder's command starts on the plan, and a
+    start on the reading would be a step in its target (~0.1 mm per N); from zero the torch eases onto the
+    deflection within ~0.2 s of the hold."""
+    if I[I_PRIMED] == 0:
+        for a in range(12):
+            S[S_H_FILT + a] = S[S_H_MEAS + a]
+            S[S_H_FILT_IN + a] = S[S_H_MEAS + a]
+        I[I_PRIMED] = 1
+    else:
+        p, g = C[C_WF], C[C_WF + 1]
+        for a in range(12):
+            _lowpass_stage(S, S_H_FILT + a, S_H_FILT_IN + a, S[S_H_MEAS + a], p, g)
+    p, g = C[C_DF], C[C_DF + 1]
+    for a in range(3):
+        y1 = _lowpass_stage(S, S_DEFL + a, S_DEFL + 3 + a, S[S_H_MEAS + a], p, g)
+        _lowpass_stage(S, S_DEFL + 6 + a, S_DEFL + 9 + a, y1, p, g)
+
+
+@numba.njit(cache=True)
 def _impedance(C, S, loop, eps_at, mode, contact_ok):
-    """impedance_step of loop 0 (outer) or 1 (inner) on the error S[eps_at:+6], state in S[S_LOOP + 24 l]."""
-    g = C_GAIN + 42 * loop
-    st = S_LOOP + 24 * loop
+    """impedance_step of loop 0 (outer) or 1 (inner) on the error S[eps_at:+6], state in S[S_LOOP + LOOP_SIZE l]."""
+    g = C_GAIN + GAIN_STRIDE * loop
+    st = S_LOOP + LOOP_SIZE * loop
     lam = C[C_LAMBDA]
     if mode == MODE_NONE:
-        for a in range(24):
+        for a in range(LOOP_SIZE):
             S[st + a] = 0.0
         return
     for a in range(6):
@@ -396,16 +458,19 @@ def _impedance(C, S, loop, eps_at, mode, contact_ok):
         eps = S[eps_at + a]
         u = (C[g + GAIN_B + a] * phi + eps) * C[g + GAIN_ZOH + a]
         v = S[st + LOOP_V + a] * C[g + GAIN_A + a] + u
-        e = S[st + LOOP_E + a] + v * lam
-        mc = C[g + GAIN_MAXC + a]
-        if abs(e) > mc:
+        x = S[st + LOOP_X + a] + v * lam
+        end = C[g + GAIN_END + a]
+        if abs(x) > end:
             v = 0.0
-        e = min(max(e, -mc), mc)
+        x = min(max(x, -end), end)
+        e = soft_saturate(x, C[g + GAIN_KNEE + a], end, C[g + GAIN_INVW + a], C[g + GAIN_MAXC + a])
         rigid = C[g + GAIN_RIGID + a] != 0.0
         if rigid:
+            x = 0.0
             e = 0.0
             v = 0.0
         S[st + LOOP_V + a] = v
+        S[st + LOOP_X + a] = x
         S[st + LOOP_E + a] = e
         if contact_ok and not rigid:
             S[st + LOOP_EPS + a] = eps
@@ -419,11 +484,12 @@ def update_kernel(C, P, S, I, mode, n_samples):
 
     In STOPPING the caller has advanced the stop (k, stop times, the plan at k_frac) before this call.
     """
+    filter_kernel(C, S, I)
     phase = I[I_PHASE]
     if phase != I[I_PREV_PHASE]:
-        # Bumpless transfer (see Controller.update)
+        # Bumpless transfer (see Controller.update), from what the loops see (the filtered wrenches)
         if phase == ENGAGING:
-            _split(C, S)
+            _split(C, S, S_H_FILT)
             for a in range(6):
                 S[S_H_INT_START + a] = S[S_H_INT_OBJ + a]
         elif phase == STOPPING:
@@ -462,14 +528,14 @@ def update_kernel(C, P, S, I, mode, n_samples):
     loops_on = phase == ENGAGING or phase == WELDING or phase == RELEASING or phase == STOPPING
     m = mode if loops_on else MODE_NONE
     if not (phase == STOPPING and I[I_BLIND] != 0):
-        _split(C, S)
+        _split(C, S, S_H_FILT)
         for a in range(6):
             S[S_EPS_E + a] = S[S_H_EXT_DES + a] - S[S_H_EXT_OBJ + a]
             S[S_EPS_I + a] = S[S_H_INT_DES + a] - S[S_H_INT_OBJ + a]
         _impedance(C, S, 0, S_EPS_E, m, contact_ok)
         _impedance(C, S, 1, S_EPS_I, m, contact_ok)
         for a in range(6):
-            d = S[S_LOOP + 24 + LOOP_E + a]
+            d = S[S_LOOP + LOOP_SIZE + LOOP_E + a]
             S[S_CORR_R1 + a] = d * 0.5
             S[S_CORR_R2 + a] = d * -0.5
     # The corrected object: T = plan (or the plan at k_frac) moved by the outer correction.
@@ -516,9 +582,10 @@ def update_kernel(C, P, S, I, mode, n_samples):
     H = S_T_OBJ_HELD
     for a in range(16):
         S[H + a] = S[T + a]
-    d0 = S[S_CORR_R1] - S[S_H_MEAS] * C[C_COMPLIANCE]
-    d1 = S[S_CORR_R1 + 1] - S[S_H_MEAS + 1] * C[C_COMPLIANCE + 1]
-    d2 = S[S_CORR_R1 + 2] - S[S_H_MEAS + 2] * C[C_COMPLIANCE + 2]
+    # Its grasp deflection from the low-passed force (S_DEFL's second stage, see Controller.__init__).
+    d0 = S[S_CORR_R1] - S[S_DEFL + 6] * C[C_COMPLIANCE]
+    d1 = S[S_CORR_R1 + 1] - S[S_DEFL + 7] * C[C_COMPLIANCE + 1]
+    d2 = S[S_CORR_R1 + 2] - S[S_DEFL + 8] * C[C_COMPLIANCE + 2]
     _rot_vec_add(S, H, d0, d1, d2)
     if phase == STOPPING:
         _mat4(S, H, S, S_T_TORCH_PLAN, S, S_T_TCP_CMD + 32)
@@ -586,7 +653,7 @@ def solve_kernel(C, P, S, I):
             err = 0.0
             for a in range(6):
                 err = max(err, abs(dx[a]))
-            if err < IK_TOLERANCE:
+            if err < IK_CONVERGED:
                 converged = True
                 break
             for r in range(6):
@@ -850,9 +917,11 @@ def torch_error_kernel(C, P, S, I, q_fb, T_torch_plan_stop):
     _mat4(C, C_T_BASE_W, F, 0, W, 0)
     _mat4(W, 0, C, C_T_TCP_FL, T1, 0)
     _mat4(T1, 0, C, C_T_OBJ_TCP1, T_obj, 0)
-    c0 = S[S_H_MEAS] * C[C_COMPLIANCE]
-    c1 = S[S_H_MEAS + 1] * C[C_COMPLIANCE + 1]
-    c2 = S[S_H_MEAS + 2] * C[C_COMPLIANCE + 2]
+    # the deflection the command follows (the filtered one): against the raw reading, a sensor drifting at
+    # 200 N/s would put the expected torch ~1 mm ahead of the command within the filter's ~60 ms lag
+    c0 = S[S_DEFL + 6] * C[C_COMPLIANCE]
+    c1 = S[S_DEFL + 7] * C[C_COMPLIANCE + 1]
+    c2 = S[S_DEFL + 8] * C[C_COMPLIANCE + 2]
     po = S[o + 76:o + 79]
     for i in range(3):
         po[i] = T_obj[4 * i + 3] - (T_obj[4 * i] * c0 + T_obj[4 * i + 1] * c1 + T_obj[4 * i + 2] * c2)
