@@ -371,6 +371,10 @@ class CanopenServoGroup(Cia402Group):
         self.host, self.port = host, port
         self.heartbeat_ms = int(heartbeat_ms)
         self.heartbeat_consumer_ms = int(heartbeat_consumer_ms or 3 * self.heartbeat_ms)
+        # The master's heartbeat goes out with the first SYNC at least heartbeat_ms minus half a cycle after the
+        # last one: compared with the full heartbeat_ms, a cycle a few microseconds early would wait for the next
+        # one, and the drives would see 15 ms gaps where 10 ms were configured, half their consumer margin gone.
+        self._hb_due_s = max(0.0, self.heartbeat_ms * 1e-3 - 0.5 * float(period_s))
         self.master_node_id = int(master_node_id)
         self.clock, self.sleep = clock, sleep
         self.sdo_timeout_s = sdo_timeout_s
@@ -668,7 +672,7 @@ class CanopenServoGroup(Cia402Group):
             if send_batch is not None:
                 # One socket write for the cycle: RPDOs, SYNC, then the heartbeat when due (same order).
                 now = self.clock()
-                if self.heartbeat_ms and now - self._last_master_hb_t >= self.heartbeat_ms * 1e-3:
+                if self.heartbeat_ms and now - self._last_master_hb_t >= self._hb_due_s:
                     send_batch(self._batch_hb)
                     self._last_master_hb_t = now
                 else:
@@ -678,7 +682,7 @@ class CanopenServoGroup(Cia402Group):
                     bus.send(msg)
                 bus.send(self._sync_msg)
                 now = self.clock()
-                if self.heartbeat_ms and now - self._last_master_hb_t >= self.heartbeat_ms * 1e-3:
+                if self.heartbeat_ms and now - self._last_master_hb_t >= self._hb_due_s:
                     bus.send(self._hb_msg)
                     self._last_master_hb_t = now
         except Exception:  # noqa: BLE001 - counted, see docstring

@@ -20,7 +20,9 @@ def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(tmp_pat
     s = json.loads(res.stdout.strip().splitlines()[-1])
     assert res.returncode == 0 and s["completed"], res.stderr[-2000:]
     assert s["exit_codes"] == {"daemon": 0, "sim_cell": 0}
-    assert s["rms_internal_force_error_n"] < 0.5
+    assert s["rms_internal_force_error_n"] < 0.5 and s["max_torch_error_m"] < 0.5e-3  # the plant's truth
+    for c in s["calibration"]:  # calibrate-ft through the daemon found the simulated 0.8 kg gripper
+        assert abs(c["mass_kg"] - 0.8) < 0.008 and abs(c["com_s"][2] - 0.08) < 1e-3
     header, records = read_telemetry(tmp_path / "telemetry.msgpack")
     assert header["format"] == "weldctl-telemetry"
     cycles = [r["cycle"] for r in records]
@@ -28,4 +30,4 @@ def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(tmp_pat
     assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
     assert s["telemetry_dropped"] == 0
     states = {r["state"] for r in records}
-    assert {"enabled", "moving", "ready", "engaging", "welding", "releasing"} <= states
+    assert {"enabled", "calibrating", "moving", "ready", "engaging", "welding", "releasing"} <= states

@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 from weldctl.commands.daemon import save_gravity
+from weldctl.commands.demo import DEMO_FIFO_PRIORITY  # the same real-time setup as `weldctl demo`
 from weldctl.config import load_cell
 from weldctl.errors import WeldctlError
 from weldctl.paths import DEFAULT_CELL
@@ -97,13 +98,15 @@ class Cell:
         self.control = self.dir / "sim-cell.sock"
         self.sim = self.daemon = None
         self.sim = _spawn(["sim-cell", "--config", str(self.cell_path), "--scenario", "paper", "--plan",
-                           str(planned / "plan"), "--control", str(self.control), "--status-every", "0"],
+                           str(planned / "plan"), "--control", str(self.control), "--status-every", "0",
+                           "--fifo-priority", str(DEMO_FIFO_PRIORITY - 10)],
                           self.dir / "sim-cell.log", "sim-cell ready")
         self.start_daemon()
 
     def start_daemon(self) -> None:
         self.daemon = _spawn(["daemon", "--config", str(self.cell_path), "--plan", str(self.planned / "plan"),
-                              "--socket", str(self.sock), "--gravity", str(self.planned / "gravity.json")],
+                              "--socket", str(self.sock), "--gravity", str(self.planned / "gravity.json"),
+                              "--fifo-priority", str(DEMO_FIFO_PRIORITY)],
                              self.dir / "daemon.log", "weldctl daemon ready")
         self.client = IpcClient(self.sock, timeout_s=10.0)
 
