@@ -191,3 +191,24 @@ def test_fuzz_master_ingest_never_raises(frames):
     if good:
         assert g.fb.age_cycles[0] == 0
         assert g.fb.pos_fb_rad[0] == pytest.approx(int.from_bytes(good[-1][2:], "little", signed=True) / 1000)
+
+
+def test_master_heartbeat_every_second_cycle_even_with_early_cycles(cell2):
+    """heartbeat_ms = 10 at a 5 ms cycle: the heartbeat rides every second SYNC even when the cycles come a few
+    microseconds early (compared with the full 10 ms it would slip to every third: 15 ms gaps)."""
+    g = group(cell2, [1, 2], heartbeat_ms=10)
+    g.open()
+    g.enable(timeout_s=3.0)
+    t = {"now": 1000.0}
+    g.clock = lambda: t["now"]
+    g._last_master_hb_t = t["now"]
+    cell2.recorded()
+    sent_at = []
+    for k in range(1, 41):
+        t["now"] = 1000.0 + k * 0.005 - 2e-6  # each cycle 2 us early
+        g.sync()
+        time.sleep(0.001)
+        if any(f[0] == 0x77F for f in cell2.recorded()):
+            sent_at.append(k)
+    assert np.diff(sent_at).max() == 2 and len(sent_at) >= 19
+    g.close()
