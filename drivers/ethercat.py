@@ -538,6 +538,11 @@ class EthercatServoGroup(Cia402Group):
         self.sync()
         self.read()
 
+    def fileno(self) -> int:
+        """-1: an EtherCAT master (pysoem) exposes no descriptor to select() on; its process data exchange is
+        one blocking send/receive in sync(). Same interface as the CANopen group's."""
+        return -1
+
     def close(self) -> None:
         """Request INIT on every slave (leaving OP makes the drives apply 0x6007, quick stop) and close the NIC
         if this group opened it. Idempotent; not RT-safe."""
