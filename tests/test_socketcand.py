@@ -199,6 +199,9 @@ def test_canopen_basenode402_peer(server):
     finally:
         network.sync.stop()
         node.rpdo[1].stop()
+        # python-can's cyclic-send threads are signalled, not joined: one mid-send would find the socket
+        # closed under it (an "unhandled thread exception" warning). 0.005 s periods: 50 ms is ten of them.
+        time.sleep(0.05)
         network.disconnect()
 
 
