@@ -36,26 +36,33 @@ class PlantServoGroup:
         self.faulted_axes = np.zeros(6, dtype=bool)
         self.blocked_axes = np.zeros(6, dtype=bool)  # stuck mechanically: enabled, but not following
         self.frozen = False
+        self._states_seen: list | None = None  # the states last written into fb
 
     def open(self) -> None:
         self.read()
 
     def read(self) -> AxisFeedback:
         """Real-time safe: positions in whole encoder counts, states, ages."""
+        fb = self.fb
         if not self.frozen:
-            q = self.plant.q_fb_rad[self.sl]
-            self.fb.pos_fb_rad[:] = np.round(q * self.counts_per_rad) / self.counts_per_rad
-            self.fb.age_cycles[:] = 0
+            q = fb.pos_fb_rad
+            np.multiply(self.plant.q_fb_rad[self.sl], self.counts_per_rad, out=q)
+            np.round(q, out=q)
+            q /= self.counts_per_rad
+            fb.age_cycles[:] = 0
         else:
-            self.fb.age_cycles += 1
+            fb.age_cycles += 1
         if self.injected_fault:
             self.states = [DriveState.FAULT] * 6
-        for i in np.flatnonzero(self.faulted_axes):
-            self.states[i] = DriveState.FAULT
-        for i, st in enumerate(self.states):
-            self.fb.state[i] = int(st)
-        self.fb.fault[:] = [st == DriveState.FAULT for st in self.states]
-        return self.fb
+        if self.faulted_axes.any():
+            for i in np.flatnonzero(self.faulted_axes):
+                self.states[i] = DriveState.FAULT
+        if self.states != self._states_seen:  # the states only change on commands and faults
+            for i, st in enumerate(self.states):
+                fb.state[i] = int(st)
+            fb.fault[:] = [st == DriveState.FAULT for st in self.states]
+            self._states_seen = list(self.states)
+        return fb
 
     def fault_axis(self, axis: int, code: int = 0x2310) -> None:
         """Put one axis into FAULT with an EMCY (code 0x2310: continuous over-current). Test hook."""

@@ -278,15 +278,16 @@ def sensor_sample(ms: MonitorState, lim: Limits, i: int, seq: int, status: int, 
         if ahead == 0 or ahead >= _SEQ_MOD // 2:
             ms.ft_stale[i] += 1
             return STALE
-    f = np.asarray(force_n, dtype=float)
-    t = np.asarray(torque_nm, dtype=float)
     if int(status) != 0:
         ms.ft_bad[i] = (STATUS, float(status))
         return STATUS
-    if not (np.isfinite(f).all() and np.isfinite(t).all()):
+    # Six plain floats: a handful of numpy calls on 3-vectors cost more than this whole check.
+    f0, f1, f2 = float(force_n[0]), float(force_n[1]), float(force_n[2])
+    t0, t1, t2 = float(torque_nm[0]), float(torque_nm[1]), float(torque_nm[2])
+    if not (math.isfinite(f0 + f1 + f2) and math.isfinite(t0 + t1 + t2)):
         ms.ft_bad[i] = (NAN, float("nan"))
         return NAN
-    fmax, tmax = float(np.abs(f).max()), float(np.abs(t).max())
+    fmax, tmax = max(abs(f0), abs(f1), abs(f2)), max(abs(t0), abs(t1), abs(t2))
     if fmax > lim.range_n[i] or tmax > lim.range_nm[i]:
         ms.ft_bad[i] = (RANGE, fmax if fmax > lim.range_n[i] else tmax)
         return RANGE
