@@ -29,5 +29,8 @@ def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(tmp_pat
     # Every cycle between start and stop of the recording is in the file, none twice, none dropped.
     assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
     assert s["telemetry_dropped"] == 0
+    # `status` over the socket answered in every state the weld goes through.
+    assert {"enabling", "enabled", "calibrating", "moving", "engaging", "welding", "releasing", "ready"} <= set(
+        s["status_states"]), s["status_states"]
     states = {r["state"] for r in records}
     assert {"enabled", "calibrating", "moving", "ready", "engaging", "welding", "releasing"} <= states

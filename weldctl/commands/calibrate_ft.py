@@ -49,7 +49,7 @@ def calibrate(client, cell, n_poses: int, out_path, max_residual_n=None, max_res
         time.sleep(POLL_S)
         status = client.call("status")
         if progress is not None and status.get("calibration"):
-            progress(status["calibration"])
+            progress(status["calibration"], status)
         if status["state"] != "calibrating":
             break
         if time.monotonic() > deadline:
@@ -80,7 +80,7 @@ def run(args) -> int:
 
     cell = load_cell(args.config)
 
-    def progress(p):
+    def progress(p, status):
         if not args.json:
             print(f"\rpose {min(p['pose'] + 1, p['poses'])}/{p['poses']} {p['phase']:8s}", end="", flush=True)
 

@@ -132,11 +132,13 @@ def run(args) -> int:
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
                          "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority)],
                         work / "daemon.log", "weldctl daemon ready")
+        seen: list[str] = []  # every state `status` reported over the socket, in order
         with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
             def wait_for(states, label):
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < STATE_TIMEOUT_S:
                     st = client.call("status")
+                    seen.append(st["state"])
                     if not args.json:
                         sys.stderr.write(f"\r  {label}: state {st['state']:10s} seam {st['seam_progress_pct']:5.1f} %  "
                                          f"internal {st['h_int_n'][2]:6.2f} N   ")
@@ -154,7 +156,8 @@ def run(args) -> int:
             client.call("enable")
             wait_for({"enabled"}, "enable")
             # `weldctl calibrate-ft`, through the same function: wrists through 10 orientations, fit, load.
-            def cal_progress(p):
+            def cal_progress(p, st):
+                seen.append(st["state"])
                 if not args.json:
                     sys.stderr.write(f"\r  calibrate-ft: pose {min(p['pose'] + 1, p['poses'])}/{p['poses']} "
                                      f"{p['phase']:8s}   ")
@@ -204,6 +207,7 @@ def run(args) -> int:
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
+            "status_states": list(dict.fromkeys(seen)),  # the distinct states `status` answered, in order
             "telemetry_records": len(records),
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",
                                                "condition")} for s in calibration["sensors"]],
