@@ -668,23 +668,20 @@ class CanopenServoGroup(Cia402Group):
         if bus is None or not self._opened:
             return
         try:
+            now = self.clock()
+            heartbeat = bool(self.heartbeat_ms) and now - self._last_master_hb_t >= self._hb_due_s
             send_batch = getattr(bus, "send_batch", None)
             if send_batch is not None:
                 # One socket write for the cycle: RPDOs, SYNC, then the heartbeat when due (same order).
-                now = self.clock()
-                if self.heartbeat_ms and now - self._last_master_hb_t >= self._hb_due_s:
-                    send_batch(self._batch_hb)
-                    self._last_master_hb_t = now
-                else:
-                    send_batch(self._batch)
+                send_batch(self._batch_hb if heartbeat else self._batch)
             else:
                 for msg in self._rpdo_msgs:
                     bus.send(msg)
                 bus.send(self._sync_msg)
-                now = self.clock()
-                if self.heartbeat_ms and now - self._last_master_hb_t >= self._hb_due_s:
+                if heartbeat:
                     bus.send(self._hb_msg)
-                    self._last_master_hb_t = now
+            if heartbeat:
+                self._last_master_hb_t = now
         except Exception:  # noqa: BLE001 - counted, see docstring
             self.counters["tx_errors"] += 1
         age = self.fb.age_cycles

@@ -45,8 +45,7 @@ def closed_form_constant_error(eps, sigma, M, B, n_steps, lam=LAMBDA_S):
 @pytest.mark.parametrize("M", [1.0, 0.3, 0.0])
 def test_constant_error_matches_closed_form(sigma, M):
     B = 65.0
-    if sigma >= sigma_bound(M, B, LAMBDA_S):
-        pytest.skip("outside the stability bound")
+    assert sigma < sigma_bound(M, B, LAMBDA_S)  # every case is inside the bound (0.245 at M = 1)
     g = make_gains(sigma=sigma, M=M, B=B)
     s = ImpedanceState()
     eps = np.array([10.0, -3.0, 0.5, 2.0, 2.0, 2.0])

@@ -25,6 +25,13 @@ class Cell:
         self.q_prev = self.plant.q_fb_rad.copy()
         self.log = []
 
+    def weld_until_welding(self):
+        """enable -> approach -> weld, stepped until the daemon is welding."""
+        d = self.daemon
+        for cmd, state in (("enable", "enabled"), ("approach", "ready"), ("weld", "welding")):
+            d.command(cmd)
+            self.run(until=state)
+
     def run(self, n=1, until=None, limit=20000):
         for i in range(limit if until else n):
             lockstep_daemon_cycle(self.daemon, self.plant, self.servos, self.q_prev)
@@ -76,12 +83,7 @@ def test_full_weld_through_every_state_with_the_arc_only_while_welding(planned):
 def test_operator_stop_mid_weld_stops_together_and_latches(planned):
     c = Cell(*planned)
     d = c.daemon
-    d.command("enable")
-    c.run(until="enabled")
-    d.command("approach")
-    c.run(until="ready")
-    d.command("weld")
-    c.run(until="welding")
+    c.weld_until_welding()
     c.run(n=400)
     d.command("stop")
     assert d.state == "stopping" and not d.arc_on
@@ -99,12 +101,7 @@ def test_operator_stop_mid_weld_stops_together_and_latches(planned):
 def test_a_drive_fault_trips_every_robot_with_the_first_cause_kept(planned):
     c = Cell(*planned)
     d = c.daemon
-    d.command("enable")
-    c.run(until="enabled")
-    d.command("approach")
-    c.run(until="ready")
-    d.command("weld")
-    c.run(until="welding")
+    c.weld_until_welding()
     c.servos[1].injected_fault = True
     c.run(n=2)
     assert d.state in ("stopping", "fault") and not d.arc_on
@@ -117,12 +114,7 @@ def test_a_drive_fault_trips_every_robot_with_the_first_cause_kept(planned):
 def test_sensor_silence_trips_within_the_configured_cycles(planned):
     c = Cell(*planned)
     d = c.daemon
-    d.command("enable")
-    c.run(until="enabled")
-    d.command("approach")
-    c.run(until="ready")
-    d.command("weld")
-    c.run(until="welding")
+    c.weld_until_welding()
     c.sensors[1].silent = True
     start = d.cycle
     c.run(until="stopping")

@@ -22,12 +22,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from test_daemon_lockstep import planned  # noqa: F401  (fixture)
 
-from weldctl.planning.plan import Planner
 from weldctl.runtime.daemon import Daemon
 from weldctl.runtime.ipc import FRAME_HEADER, IpcServer, encode_frame
 from weldctl.runtime.lockstep import robot2_start_on_true_base
-from weldctl.scenario import load_scenario
 from weldctl.sim.calibration import simulate_calibration
 from weldctl.sim.inproc import PlantForceSensor, PlantServoGroup, lockstep_daemon_cycle
 from weldctl.sim.plant import CellPlant, PlantScenario
@@ -42,13 +41,6 @@ UNLOADED_CYCLES = 400
 QUIET_MAX_CYCLES = 50  # the well-behaved client's worst wait, in daemon cycles (GIL hand-offs between the
 # abuser threads of this process add several cycles; tests/test_runtime_ipc.py bounds the server alone at 2 polls)
 MAX_LOADED_CYCLES = 8000  # 40 s of 5 ms cycles: the load must be over well before
-
-
-@pytest.fixture(scope="module")
-def planned():
-    scenario = load_scenario("paper")
-    planner = Planner(scenario.cell)
-    return scenario, planner, planner.plan(optimise=False)
 
 
 class PacedDaemon:
@@ -103,7 +95,7 @@ class PacedDaemon:
 
 
 @pytest.fixture
-def welding(planned):
+def welding(planned):  # noqa: F811
     """A daemon welding the paper's seam, its socket in a short temporary directory."""
     d = tempfile.mkdtemp(prefix="weldctl-abuse-")
     rig = PacedDaemon(*planned, Path(d) / "weldctl.sock")

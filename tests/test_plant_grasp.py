@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
+from test_plant_reference import _q_grasp
 
-from weldctl.config import rpy_matrix
 from weldctl.control.gravity import identify
 from weldctl.kinematics import RobotModel
-from weldctl.seam import SeamGeometry
-from weldctl.sim.plant import CellPlant, PlantScenario, true_base_world
+from weldctl.sim.plant import CellPlant, PlantScenario
 
 G = np.array([0.0, 0.0, -9.81])
 PERIOD_S = 0.005
@@ -22,22 +21,7 @@ def models(cell):
 @pytest.fixture(scope="module")
 def q_grasp(cell, models):
     """Both transfer robots on the workpiece in the flat welding position, robot 2 squeezing ~1 mm into the seam."""
-    seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
-    T_obj = np.eye(4)
-    T_obj[:3, :3] = rpy_matrix((0.0, 0.0, cell.seam.weld_yaw_rad)) @ seam.frame(0.0).T
-    T_obj[:3, 3] = cell.layout.object_xyz_m
-    qs = []
-    for i in range(2):
-        r = cell.robots[i]
-        T_tcp = T_obj @ r.T_tcp_obj
-        if i == 1:
-            T_tcp[:3, 3] += 0.001 * T_tcp[:3, 2]
-        T_f = np.linalg.inv(true_base_world(r, (0.0,) * 6)) @ T_tcp @ np.linalg.inv(r.T_tcp_flange)
-        res = models[i].ik(T_f, np.array(r.home_rad))
-        assert res.ok, res.reason
-        qs.append(res.q)
-    qs.append(np.array(cell.robots[2].home_rad))
-    return np.concatenate(qs)
+    return _q_grasp(cell, models, 0.001)
 
 
 def _settle(plant, q_cmd, seconds):
