@@ -526,7 +526,10 @@ class SimCell:
         if not isinstance(path, str):
             raise WeldctlError("truth_save: path must be a string")
         rows = self.truth()
-        np.savez(path, rows=rows, columns=np.array(TRUTH_COLUMNS))
+        try:
+            np.savez(path, rows=rows, columns=np.array(TRUTH_COLUMNS))
+        except OSError as exc:
+            raise WeldctlError(f"truth_save: cannot write {path}: {exc}") from None
         return {"rows": len(rows), "path": path}
 
     def _h_release(self, args: dict) -> dict:

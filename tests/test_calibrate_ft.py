@@ -242,3 +242,26 @@ def test_daemon_calibrates_the_released_plant_and_loads_the_fit(cell):
     rig.run(until="fault", limit=20000)
     assert d.fault.source.startswith("sensor") and "during the wrist calibration" in d.fault.message
     assert max(f for _, _, f, _ in rig.log[-400:]) < scenario.cell.safety.max_internal_force_n
+
+
+def test_gravity_command_loads_and_an_unwritable_save_path_is_named(cell, tmp_path):
+    """`gravity` replaces the models the daemon uses; a save that fails names the path and keeps the load."""
+    from test_daemon_lockstep import Cell as Rig
+
+    from weldctl.planning.plan import Planner
+    from weldctl.scenario import load_scenario
+    from weldctl.sim.calibration import simulate_calibration
+
+    scenario = load_scenario("paper")
+    planner = Planner(scenario.cell)
+    d = Rig(scenario, planner, planner.plan(optimise=False)).daemon
+    models = [simulate_calibration(cell, i, 3) for i in range(2)]
+    d.gravity_path = str(tmp_path / "no-such-dir" / "gravity.json")
+    with pytest.raises(WeldctlError, match="loaded, but not saved to .*no-such-dir"):
+        d.command("gravity", {"sensors": [cal.model_to_plain(m) for m in models], "save": True})
+    assert d.ctrl.gravity[1].mass_kg == models[1].mass_kg
+    d.gravity_path = str(tmp_path / "gravity.json")
+    d.command("gravity", {"sensors": [cal.model_to_plain(m) for m in models], "save": True})
+    assert cal.load_calibration(tmp_path / "gravity.json")[0].mass_kg == models[0].mass_kg
+    with pytest.raises(ConfigError, match="list of two maps"):
+        d.command("gravity", {"sensors": "x"})

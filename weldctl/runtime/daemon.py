@@ -232,7 +232,10 @@ class Daemon:
             models = calibrate.models_from_plain(args or {}, "gravity")
             self.set_gravity(models)
             if (args or {}).get("save") and self.gravity_path:
-                calibrate.save_calibration(self.gravity_path, models)  # a few hundred us, never while welding
+                try:
+                    calibrate.save_calibration(self.gravity_path, models)  # a few hundred us, never while welding
+                except OSError as exc:
+                    raise WeldctlError(f"gravity: loaded, but not saved to {self.gravity_path}: {exc}") from None
         elif cmd == "weld":
             self.cs = self.ctrl.new_state()
             self.cs.phase = ENGAGING
