@@ -111,10 +111,18 @@ def _socketcand_bus_class():
         def send_batch(self, msgs) -> None:
             """Transmit several frames, in order, with one sendall. Raises can.CanOperationError (from the
             OSError) if the socket fails. RT-safe."""
-            text = "".join([socketcand_send_element(m.arbitration_id, m.data, m.is_extended_id, m.dlc)
-                            for m in msgs])
+            self.send_encoded(self.encode_batch(msgs))
+
+        @staticmethod
+        def encode_batch(msgs) -> bytes:
+            """The `< send .. >` elements of msgs, in order, as send_batch writes them. RT-safe."""
+            return "".join([socketcand_send_element(m.arbitration_id, m.data, m.is_extended_id, m.dlc)
+                            for m in msgs]).encode("ascii")
+
+        def send_encoded(self, data: bytes) -> None:
+            """One sendall of bytes from encode_batch (several batches may be joined). RT-safe."""
             try:
-                self._sock.sendall(text.encode("ascii"))
+                self._sock.sendall(data)
                 if self._quickack:
                     self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
             except OSError as e:
@@ -406,6 +414,8 @@ class CanopenServoGroup(Cia402Group):
         self._hb_msg = None
         self._batch: tuple = ()
         self._batch_hb: tuple = ()
+        self._tx: bytes | None = None  # the cycle's RPDOs + SYNC as socket text (socketcand), see _encode
+        self._hb_tx = b""
 
     # ------------------------------------------------------------------ setup
     def _make_bus(self):
@@ -538,6 +548,9 @@ class CanopenServoGroup(Cia402Group):
         # The same Message objects (their data is staged in place), as tuples for SocketcandBatchBus.send_batch.
         self._batch = (*self._rpdo_msgs, self._sync_msg)
         self._batch_hb = (*self._batch, self._hb_msg)
+        encode = getattr(self._bus, "encode_batch", None)
+        self._hb_tx = encode((self._hb_msg,)) if encode is not None else b""
+        self._tx = None
 
     # enable, enable_step, disable_step, fault_reset, stuck_description: drivers/cia402_group.py
     LABEL = "bus"
@@ -653,10 +666,18 @@ class CanopenServoGroup(Cia402Group):
         for msg, cw, target in zip(self._rpdo_msgs, cws, targets, strict=False):
             pack(msg.data, 0, cw & 0xFFFF, target)
         self._last_cw[:] = cws
+        self._encode()
 
     def _stage(self, i: int, controlword: int, target_counts: int) -> None:
         _RPDO_FMT.pack_into(self._rpdo_msgs[i].data, 0, controlword & 0xFFFF, target_counts)
         self._last_cw[i] = controlword
+        self._tx = None  # encoded again by sync()
+
+    def _encode(self) -> None:
+        """The cycle's socket text (RPDOs + SYNC), encoded while staging, so that sync() is one sendall and
+        the three buses' SYNCs leave within microseconds of each other (the robots move together)."""
+        encode = getattr(self._bus, "encode_batch", None)
+        self._tx = encode(self._batch) if encode is not None else None
 
     def sync(self) -> None:
         """Send every RPDO, then ONE SYNC (and the master heartbeat when due). RT-safe.
@@ -670,10 +691,12 @@ class CanopenServoGroup(Cia402Group):
         try:
             now = self.clock()
             heartbeat = bool(self.heartbeat_ms) and now - self._last_master_hb_t >= self._hb_due_s
-            send_batch = getattr(bus, "send_batch", None)
-            if send_batch is not None:
+            send_encoded = getattr(bus, "send_encoded", None)
+            if send_encoded is not None:
                 # One socket write for the cycle: RPDOs, SYNC, then the heartbeat when due (same order).
-                send_batch(self._batch_hb if heartbeat else self._batch)
+                if self._tx is None:
+                    self._encode()
+                send_encoded(self._tx + self._hb_tx if heartbeat else self._tx)
             else:
                 for msg in self._rpdo_msgs:
                     bus.send(msg)

@@ -16,10 +16,11 @@ CiA 402 machinery (NMT, SDO, PDO, state machine, watchdogs, quick-stop and fault
 window) but its position loop is neutralised (servo bandwidth 0 Hz, damping 1: between two plant ticks the
 emulator only extrapolates at constant velocity). Every tick the loop
 1. reads each drive's setpoint (`target_counts`): in OPERATION ENABLED the CSP target latched at the last
-   SYNC, interpolated linearly over the interpolation period 0x60C2 like a real CSP drive; in QUICK STOP
-   ACTIVE / FAULT REACTION ACTIVE the drive's own stop ramp; in every other state the axis holds where it
-   stands (q_cmd = the drive's reported position, the brake);
-2. steps the plant to the tick with those commands (the plant's servo: `robots[r].drive.servo_bandwidth_hz`);
+   SYNC, interpolated linearly over the interpolation period 0x60C2 from the SYNC's arrival like a real CSP
+   drive; in QUICK STOP ACTIVE / FAULT REACTION ACTIVE the drive's own stop ramp; in every other state the
+   axis holds where it stands (q_cmd = the drive's reported position, the brake);
+2. steps the plant to the tick with those commands, ramped from the previous tick's (the plant's servo:
+   `robots[r].drive.servo_bandwidth_hz`);
 3. writes the plant's actual position and velocity back into the drive (`pos_counts`, `vel_counts_s`), so
    0x6064 in the TPDO is the plant's axis (rounded to whole counts by the drive), and the drive's
    following-error check (window `following_error_max_rad` in counts, 0x6066 timeout) compares its latched
@@ -69,6 +70,7 @@ TRUTH_EVERY_S = 0.005
 TRUTH_ROWS = 60_000
 TRUTH_COLUMNS = ("t_mono", "h_int_fx", "h_int_fy", "h_int_fz", "h_int_tx", "h_int_ty", "h_int_tz",
                  "torch_x", "torch_y", "torch_z", *(f"T_obj_{r}{c}" for r in range(3) for c in range(4)))
+SYNC_SPREAD_ROWS = 4096  # cycles of SYNC spread kept for status (20 s at 5 ms)
 MAX_BACKLOG_S = 0.25  # a backlog beyond this is dropped rather than worked off
 IPC_BUDGET_S = 0.0003
 WARMUP_S = 0.02  # plant time stepped before serving, so the first real ticks do not build caches
@@ -174,9 +176,11 @@ class SimCell:
         self.disturbance_at_s = disturbance_at_s
         self._t_dist0: float | None = None
         spec = scenario.spec
-        disturbance = None if disturbance_at_s is None else self._disturbance
-        self.plant = CellPlant(cell, robots, PlantScenario(spec.seed, scenario.base_error, disturbance,
-                                                           spec.sensor_noise), q0_rad)
+        # The disturbance timeline is off (zero) until `--disturbance-at` or the `disturb` command starts it.
+        has_dist = bool(spec.disturbance)
+        self.plant = CellPlant(cell, robots, PlantScenario(
+            spec.seed, scenario.base_error, self._disturbance if has_dist else None, spec.sensor_noise,
+            self._disturbance_batch if has_dist else None), q0_rad)
         self.q0_rad = np.array(q0_rad, dtype=float)
 
         ports = {(b.host, b.port) for b in cell.buses}
@@ -206,6 +210,15 @@ class SimCell:
                 drive_bus.drives[nid] = drive
                 self.axes.append(_Axis(j, drive, float(cpr), channel, pos))
         self._q_cmd = self.q0_rad.copy()
+        self._q_prev = self.q0_rad.copy()
+        # SYNC spread: per cycle, the latest minus the earliest SYNC arrival over the buses. The emulated
+        # drives latch their targets at their SYNC, so this is how far apart the robots start moving.
+        self._sync_rep = [next(iter(b.drives.values())) for b in self.buses.values() if b.drives]
+        self._sync_last = [0.0] * len(self._sync_rep)
+        self._sync_fresh = [False] * len(self._sync_rep)
+        self._sync_spread_s = np.zeros(SYNC_SPREAD_ROWS)
+        self._sync_spread_n = 0
+        self._sync_offset_sum_s = [0.0] * len(self._sync_rep)  # each bus's SYNC after the first bus's, summed
 
         self._wrench = [((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))]
         self._newest = [None, None]
@@ -217,7 +230,8 @@ class SimCell:
         self.ipc: IpcServer | None = None
         self.handlers: dict[str, Callable[[dict], object]] = {"status": self._h_status, "inject": self._h_inject,
                                                               "release": self._h_release, "grasp": self._h_grasp,
-                                                              "truth_save": self._h_truth_save}
+                                                              "truth_save": self._h_truth_save,
+                                                              "disturb": self._h_disturb}
         self.injectors: dict[str, Callable[[str, str, dict], object]] = {
             **dict.fromkeys(_SENSOR_INJECT, self._inject_sensor),
             **dict.fromkeys(_DRIVE_INJECT, self._inject_drive),
@@ -259,7 +273,9 @@ class SimCell:
         self._take_samples()
         self._feedback()
         try:
-            self.server = SocketcandServer(self.buses, port=self.can_port, host=self.can_host)
+            # Kernel arrival stamps only against the real monotonic clock (tests may run a virtual one).
+            self.server = SocketcandServer(self.buses, port=self.can_port, host=self.can_host,
+                                           rx_timestamps=self.clock is time.monotonic)
             for i, s in enumerate(self.sensor_cfg):
                 self.sensors.append(FtSensorEmulator(
                     source=self._source(i), port=s.port, host=s.address, counts_per_n=s.counts_per_n,
@@ -276,7 +292,7 @@ class SimCell:
         self._gc_active = True
         self.t0_s = self.clock()
         self._plant_t0 = self.plant.t_s
-        self._t_dist0 = self._plant_t0 + (self.disturbance_at_s or 0.0)
+        self._t_dist0 = None if self.disturbance_at_s is None else self._plant_t0 + self.disturbance_at_s
         self._cpu0 = _cpu_s()
         self._opened = True
 
@@ -380,14 +396,19 @@ class SimCell:
         the drives, sensor records out, control requests served. The loop's hot path."""
         server = self.server
         server.poll(now_s, 0.0)
+        # The chunk ramps from the setpoints of the previous tick's end to those of now, as a CSP drive's
+        # interpolation does between them; a 1 ms staircase rings the stiff wrists at 1 kHz.
+        q_prev = self._q_prev
+        q_prev[:] = self._q_cmd
         q_cmd = self._commands(now_s)
-        self.plant.step(self.plant.t_s, q_cmd, n_ticks * self.tick_s)
+        self.plant.step(self.plant.t_s, q_cmd, n_ticks * self.tick_s, ramp_from=q_prev)
         self.ticks += n_ticks
         self._feedback()
         # Frames that came in during the plant step are answered now rather than after the rest of the tick
         # (one epoll_wait when none did): a SYNC then waits for at most the plant step, not the whole tick.
         server.poll(self.clock(), 0.0, step_all=False)
         self._take_samples()
+        self._note_sync_spread()
         if self.ticks % self._truth_every < n_ticks:
             self._record_truth()
         for em in self.sensors:
@@ -405,17 +426,51 @@ class SimCell:
             if state is DriveState.OPERATION_ENABLED:
                 ref = d.target_counts
                 if ref != ax.ref_seen:  # a new CSP target latched at SYNC: interpolate to it over 0x60C2
+                    # from the SYNC's arrival, not this tick: three buses whose SYNCs straddle a tick would
+                    # otherwise move 1 ms apart, and the grasps' relative error is the internal force.
+                    t_sync = d.last_sync_t_s
+                    if not now_s - ax.ip_s <= t_sync <= now_s:
+                        t_sync = now_s
                     ax.ref_seen = ref
-                    ax.ip_from, ax.ip_to, ax.ip_t0 = ax.cmd, ref, now_s
+                    ax.ip_from = _ramp_at(ax, t_sync)
+                    ax.ip_to, ax.ip_t0 = ref, t_sync
                     ax.ip_s = _interpolation_period_s(d)
-                u = (now_s - ax.ip_t0) / ax.ip_s if ax.ip_s > 0 else 1.0
-                ax.cmd = ax.ip_to if u >= 1.0 else ax.ip_from + (ax.ip_to - ax.ip_from) * u
+                ax.cmd = _ramp_at(ax, now_s)
             else:
                 # Stop ramps are the drive's own setpoint; without torque the brake holds the axis.
                 ax.cmd = d.target_counts if state in _TORQUE_RAMP_STATES else d.pos_counts
                 ax.ref_seen = ax.ip_from = ax.ip_to = ax.cmd
             q_cmd[ax.j] = ax.cmd / ax.cpr
         return q_cmd
+
+    def _note_sync_spread(self) -> None:
+        """Once every bus has seen a new SYNC: its spread (latest - earliest arrival) into the ring."""
+        fresh, last = self._sync_fresh, self._sync_last
+        for i, d in enumerate(self._sync_rep):
+            t = d.last_sync_t_s
+            if t != last[i]:
+                last[i] = t
+                fresh[i] = True
+        if fresh and all(fresh):
+            self._sync_spread_s[self._sync_spread_n % SYNC_SPREAD_ROWS] = max(last) - min(last)
+            self._sync_spread_n += 1
+            offsets = self._sync_offset_sum_s
+            for i in range(len(last)):
+                offsets[i] += last[i] - last[0]
+            for i in range(len(fresh)):
+                fresh[i] = False
+
+    def sync_spread_us(self) -> dict:
+        """p50 / p99 / max of the SYNC spread over the buses (us), over the newest SYNC_SPREAD_ROWS cycles."""
+        n = min(self._sync_spread_n, SYNC_SPREAD_ROWS)
+        if n == 0:
+            return {"n": 0}
+        v = self._sync_spread_s[:n] * 1e6
+        # The mean signed offsets matter most: a bus that is late on average moves its robot behind the
+        # others by that much all the time, a grasp error proportional to the robot's speed.
+        return {"n": int(self._sync_spread_n), "p50": float(np.percentile(v, 50)),
+                "p99": float(np.percentile(v, 99)), "max": float(v.max()), "mean": float(v.mean()),
+                "offset_mean_per_bus": [1e6 * o / self._sync_spread_n for o in self._sync_offset_sum_s]}
 
     def _feedback(self) -> None:
         q = self.plant.q_fb_rad.tolist()  # Python floats: the same IEEE products as per-element numpy scalars
@@ -441,6 +496,25 @@ class SimCell:
         if self._t_dist0 is None:
             return np.zeros(6)
         return self.scenario.disturbance_world(t_plant_s - self._t_dist0)
+
+    def _disturbance_batch(self, t_plant_s: np.ndarray) -> np.ndarray:
+        if self._t_dist0 is None:
+            return np.zeros((np.size(t_plant_s), 6))
+        return self.scenario.disturbance_world_batch(t_plant_s - self._t_dist0)
+
+    def _h_disturb(self, args: dict) -> dict:
+        """Start the scenario's disturbance timeline (its times count from the weld start) `at_s` seconds of
+        plant time from now, or stop it (`off`). `weldctl demo` starts it with the weld, as lockstep does."""
+        if args.get("off"):
+            self._t_dist0 = None
+            return {"disturbance": False}
+        at_s = args.get("at_s", 0.0)
+        if isinstance(at_s, bool) or not isinstance(at_s, int | float) or not 0.0 <= at_s <= 3600.0:
+            raise WeldctlError(f"disturb: at_s = {at_s!r} must be a number of seconds in [0, 3600]")
+        if not self.scenario.spec.disturbance:
+            raise WeldctlError(f"disturb: scenario {self.scenario.spec.name!r} has no disturbance")
+        self._t_dist0 = self.plant.t_s + float(at_s)
+        return {"disturbance": True, "weld_t0_plant_s": self._t_dist0 - self._plant_t0}
 
     # ------------------------------------------------------------------ status and injection
     def drives_enabled(self) -> int:
@@ -489,6 +563,7 @@ class SimCell:
             "can_port": self.server.port if self.server else self.can_port,
             "sensors": sensors,
             "disturbance_at_s": self.disturbance_at_s, "gc": self.gc.stats,
+            "sync_spread_us": self.sync_spread_us(),
         }
 
     def status_line(self) -> str:
@@ -615,6 +690,14 @@ class SimCell:
     @property
     def sensor_ports(self) -> list[int]:
         return [em.port for em in self.sensors]
+
+
+def _ramp_at(ax: _Axis, t_s: float) -> float:
+    """The axis's CSP interpolation setpoint (counts) at t_s: ip_from -> ip_to over ip_s from ip_t0."""
+    u = (t_s - ax.ip_t0) / ax.ip_s if ax.ip_s > 0 else 1.0
+    if u >= 1.0:
+        return ax.ip_to
+    return ax.ip_from + (ax.ip_to - ax.ip_from) * max(0.0, u)
 
 
 def _interpolation_period_s(drive: CiA402Drive) -> float:

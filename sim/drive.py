@@ -341,6 +341,11 @@ class CiA402Drive:
         """The setpoint the position loop tracks now (latched target, or the stop ramp)."""
         return self._ref
 
+    @property
+    def last_sync_t_s(self) -> float:
+        """When the newest SYNC arrived (the `now` it was handled with): the instant a CSP target latched."""
+        return self._last_sync_t
+
     def _refresh_live(self) -> None:
         self._e_sw.value = self.statusword
         self._e_pos.value = _round_i32(self.pos_counts)

@@ -19,6 +19,7 @@ import binascii
 import selectors
 import signal
 import socket
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -29,6 +30,12 @@ MAX_COMMAND_CHARS = 200  # socketcand's own limit for one `< ... >` element is s
 MAX_OUTBUF_BYTES = 1 << 20  # a client this far behind is dropped
 RAW_HOLDOFF_S = 0.05  # frames to a new raw client wait until it has read `< ok >` (see _Client.gate_open)
 _ID11 = tuple(b"%03X" % i for i in range(0x800))  # the %03X text of every standard identifier
+# Kernel receive timestamps on the TCP sockets (Linux tcp_recv_timestamp: a SCM_TIMESTAMPNS cmsg with the
+# CLOCK_REALTIME arrival of the newest segment read). Python does not export the constant; 35 is
+# SO_TIMESTAMPNS(_OLD) in asm-generic/socket.h, which x86-64 and arm64 use.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TS_CMSG_BYTES = socket.CMSG_SPACE(16)  # struct timespec on 64-bit Linux
+_TIMESPEC = struct.Struct("qq")
 
 
 class _Client:
@@ -82,11 +89,17 @@ class SocketcandServer:
     """socketcand server for emulated buses: `channels` maps a channel name to its DriveBus."""
 
     def __init__(self, channels: dict[str, DriveBus], port: int = 0, host: str = "127.0.0.1",
-                 wall_clock: Callable[[], float] = time.time):
+                 wall_clock: Callable[[], float] = time.time, rx_timestamps: bool = False):
+        """rx_timestamps: frames are handled at the kernel's arrival time of their segment (CLOCK_MONOTONIC,
+        converted from the CLOCK_REALTIME stamp) instead of poll()'s now_s, when that is earlier. Only for
+        a host whose now_s is time.monotonic(): a SYNC then latches when the master sent it, not when this
+        loop got round to reading it (a bus read after another bus's frames were handled would otherwise
+        lag by that work, and its robot with it)."""
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"socketcand emulator serves loopback only, not {host}")
         self.channels = dict(channels)
         self.wall_clock = wall_clock
+        self.rx_timestamps = bool(rx_timestamps) and sys.platform.startswith("linux")
         self._sel = selectors.DefaultSelector()
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -133,6 +146,11 @@ class SocketcandServer:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.rx_timestamps:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            except OSError:
+                self.rx_timestamps = False
         c = _Client(sock)
         self._clients.append(c)
         self._sel.register(sock, selectors.EVENT_READ, c)
@@ -151,7 +169,16 @@ class SocketcandServer:
 
     def _read(self, c: _Client, now_s: float) -> None:
         try:
-            chunk = c.sock.recv(65536)
+            if self.rx_timestamps:
+                chunk, anc, _, _ = c.sock.recvmsg(65536, _TS_CMSG_BYTES)
+                for level, kind, data in anc:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+                        sec, nsec = _TIMESPEC.unpack_from(data)
+                        t_rx = sec + 1e-9 * nsec - (time.time() - time.monotonic())
+                        if now_s - 0.1 < t_rx < now_s:  # a sane stamp that is earlier: use it
+                            now_s = t_rx
+            else:
+                chunk = c.sock.recv(65536)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:

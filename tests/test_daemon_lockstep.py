@@ -1,5 +1,7 @@
 """The daemon's cycle and state machine in lockstep on the plant (in-process drivers, no clock)."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -129,3 +131,28 @@ def test_set_validates_like_the_config(planned):
         c.daemon.command("set", {"key": "control.outer.sigma", "value": 0.4})
     with pytest.raises(WeldctlError, match="not tunable"):
         c.daemon.command("set", {"key": "control.mode", "value": 1})
+
+
+def test_record_stop_is_finished_by_the_cycle_and_the_file_is_complete(planned, tmp_path):
+    """`record` never waits for the writer child: stopping hands the file to the publish slot, which
+    flushes, ends the pipe and reaps the child; status says when the file is complete."""
+    from weldctl.runtime.telemetry import read_telemetry
+
+    c = Cell(*planned)
+    d = c.daemon
+    with pytest.raises(WeldctlError, match="cannot write"):
+        d.command("record", {"path": str(tmp_path / "no-such-dir" / "t.msgpack")})
+    path = tmp_path / "t.msgpack"
+    assert d.command("record", {"path": str(path)})["recording"] == str(path)
+    c.run(50)
+    d.command("record", {})
+    assert d.status()["telemetry_closing"] == 1  # not finished inside the command
+    records = d.telemetry_records
+    deadline = time.monotonic() + 30.0  # the child's start-up and exit, on a loaded machine
+    while d.status()["telemetry_closing"] and time.monotonic() < deadline:
+        c.run(1)
+    st = d.status()
+    assert st["telemetry_closing"] == 0 and st["telemetry_error"] is None
+    _, recs = read_telemetry(path)
+    assert len(recs) == records == 50
+    assert [r["cycle"] for r in recs] == list(range(recs[0]["cycle"], recs[0]["cycle"] + 50))

@@ -143,3 +143,27 @@ def test_sim_cell_release_and_grasp_commands(cell, tmp_path):
         assert sim.handlers["grasp"]({}) == {"grasped": True} and sim.plant.grasped
     finally:
         sim.close()
+
+
+def test_sim_cell_disturb_starts_the_timeline_with_the_weld(tmp_path):
+    """`disturb` makes the plant feel the scenario's world wrench at (weld time) = plant time - start."""
+    from weldctl.errors import WeldctlError
+    from weldctl.scenario import load_scenario
+    from weldctl.sim.cell import build_sim_cell
+
+    scenario = load_scenario("paper")
+    sim = build_sim_cell(scenario, control_path=tmp_path / "ctl.sock")
+    try:
+        t = sim.plant.t_s + np.array([0.0, 1.0, 9.0, 20.3])
+        np.testing.assert_array_equal(sim._disturbance_batch(t), 0.0)  # off until started
+        with pytest.raises(WeldctlError, match="at_s"):
+            sim.handlers["disturb"]({"at_s": -1.0})
+        sim.handlers["disturb"]({"at_s": 1.5})
+        want = scenario.disturbance_world_batch(t - sim.plant.t_s - 1.5)
+        assert np.abs(want).max() > 0.1  # the instants pick both sines
+        np.testing.assert_allclose(sim._disturbance_batch(t), want, atol=1e-12)
+        np.testing.assert_allclose(sim._disturbance(float(t[2])), want[2], atol=1e-12)
+        assert sim.handlers["disturb"]({"off": True}) == {"disturbance": False}
+        np.testing.assert_array_equal(sim._disturbance_batch(t), 0.0)
+    finally:
+        sim.close()

@@ -3,6 +3,7 @@
 import io
 import os
 import signal
+import time
 
 import msgpack
 import pytest
@@ -164,3 +165,29 @@ def test_writer_process_round_trip(tmp_path, alarm):
 def test_writer_process_reports_an_unwritable_path(tmp_path):
     with pytest.raises(WeldctlError, match="did not start: cannot open"):
         TelemetryWriter.to_process(tmp_path / "missing" / "t.wtl", period_s=0.005, config=CONFIG)
+
+
+def test_close_step_finishes_the_file_without_waiting(tmp_path, alarm):
+    """The daemon's stop: each close_step() returns at once; the file is complete once one returns True."""
+    path = tmp_path / "t.wtl"
+    w = TelemetryWriter.to_process(path, period_s=0.005, config=CONFIG, wait_ready=False)
+    for k in range(2000):
+        w.append(record(k))
+        w.flush()
+    steps = 1
+    while not w.close_step():  # a blocking close would be done in the first call
+        steps += 1
+        time.sleep(0.005)
+    assert not w.append(record(9999))  # refused once closing began
+    assert steps > 1  # the child had to start, drain and exit after the first call returned
+    assert w.error is None
+    header, records = read_telemetry(path)
+    assert [x["cycle"] for x in records] == list(range(2000))
+
+
+def test_unready_writer_reports_an_unwritable_path_later(tmp_path, alarm):
+    w = TelemetryWriter.to_process(tmp_path / "missing" / "t.wtl", period_s=0.005, config=CONFIG, wait_ready=False)
+    w.append(record(0))
+    while not w.close_step():
+        time.sleep(0.005)
+    assert "missing" in w.error and "cannot open" in w.error

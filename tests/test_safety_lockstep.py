@@ -176,7 +176,10 @@ CASES = {
     "sensor status bit": (lambda r: r.sensors[0].inject("status"), "sensor ft1", 1, 2),
     "sensor NaN": (lambda r: r.sensors[1].inject("nan"), "sensor ft2", 1, 2),
     "sensor out of range": (lambda r: r.sensors[1].inject("spike", (0.0, 0.0, 2000.0)), "sensor ft2", 1, 2),
-    "force spike": (lambda r: r.sensors[0].inject("spike", (0.0, 0.0, 150.0), samples=3), "external force", 1, 2),
+    # 140 N on one sensor along the press: half of it is resultant (70 N, above the 60 N external limit), the
+    # internal part 70 - 15 = 55 N stays below its 60 N limit. 150 N put the internal part at 60.0 N, on
+    # the limit, and which monitor tripped first then depended on the last digit.
+    "force spike": (lambda r: r.sensors[0].inject("spike", (0.0, 0.0, 140.0), samples=3), "external force", 1, 2),
     # 0.2 N per sample: the tolerance (10 N) is crossed after ~50 cycles, then it must persist 10 cycles.
     "sensor drift (cross-check)": (lambda r: r.sensors[0].inject("drift", (0.0, 0.0, 0.2)),
                                    "sensor cross-check", 70, 2),

@@ -313,3 +313,30 @@ def test_poll_without_step_all_steps_only_the_buses_that_got_frames():
         sock.close()
     finally:
         server.close()
+
+
+@pytest.mark.parametrize("stamps", [False, True])
+def test_rx_timestamps_latch_a_sync_when_it_arrived_not_when_it_was_read(stamps):
+    """With kernel receive stamps a SYNC read 30 ms after it arrived is handled at its arrival time."""
+    buses = {"can0": DriveBus.with_nodes((1,))}
+    server = SocketcandServer(buses, port=0, rx_timestamps=stamps)
+    try:
+        sock = _raw_client(server, "can0")
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # else Nagle holds the SYNC for the ACK
+        sock.sendall(b"< send 000 2 1 0 >")  # NMT start: SYNCs count from here
+        _exchange(server, sock, [], settle_s=0.02)
+        drive = buses["can0"].drives[1]
+        assert drive.nmt_state == 0x05
+        t_sent = time.monotonic()
+        sock.sendall(b"< send 080 0  >")
+        time.sleep(0.03)
+        t_read = time.monotonic()
+        server.poll(t_read, 0.0)
+        assert drive.counters["syncs"] == 1
+        if stamps:
+            assert t_sent - 0.005 < drive.last_sync_t_s < t_read - 0.02
+        else:
+            assert drive.last_sync_t_s == t_read
+        sock.close()
+    finally:
+        server.close()

@@ -220,6 +220,8 @@ class Control:
     grasp_compliance_m_n: tuple[float, ...] = vec(3, 0.0, 0.01, default=(0.0, 0.0, 0.0), unit="m/N",
                                                   help="robot 1's gripper + sensor compliance, TCP axes")
     engage_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")
+    engage_settle_s: float = num(0.0, 10.0, default=0.5, unit="s",
+                                 help="held at the full internal force after the ramp, before the torch starts")
     release_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")
     wrench_filter_hz: float = num(1.0, 1000.0, default=40.0, unit="Hz",
                                   help="corner of the low-pass on the measured wrenches the force loops see "

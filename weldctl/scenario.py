@@ -20,7 +20,6 @@ AXES = ("x", "y", "z", "rx", "ry", "rz")
 @dataclass(frozen=True, kw_only=True)
 class Timeline:
     hold_s: float = num(0.0, 10.0, default=0.2, unit="s")
-    settle_s: float = num(0.0, 10.0, default=0.5, unit="s")
 
 
 @dataclass(frozen=True, kw_only=True)

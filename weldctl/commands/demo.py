@@ -169,6 +169,10 @@ def run(args) -> int:
             sim.call("grasp")  # the operator closes the grippers on the pipes
             client.call("approach")
             wait_for({"ready"}, "approach")
+            # The scenario's disturbance counts from the torch start, as in the lockstep run it is compared with.
+            ctl = scenario.cell.control
+            if scenario.spec.disturbance:
+                sim.call("disturb", at_s=ctl.engage_ramp_s + ctl.engage_settle_s)
             client.call("weld")
             wait_for({"welding"}, "engage")
             wait_for({"releasing"}, "weld")
@@ -177,7 +181,16 @@ def run(args) -> int:
             stats = client.call("stats")
             client.call("record")
             status = client.call("status")
+            deadline = time.monotonic() + STATE_TIMEOUT_S
+            while status["telemetry_closing"]:  # the writer child finishes the file outside the cycle
+                if time.monotonic() > deadline:
+                    raise WeldctlError(f"telemetry file still being written after {STATE_TIMEOUT_S:g} s")
+                time.sleep(0.05)
+                status = client.call("status")
+            if status["telemetry_error"]:
+                raise WeldctlError(status["telemetry_error"])
             sim.call("truth_save", path=str(work / "truth.npz"))
+            sim_status = sim.call("status")
         header, records = read_telemetry(telemetry)
         weld = [r for r in records if r["state"] == "welding"]
         h = np.array([r["h_int"] for r in weld])
@@ -207,6 +220,8 @@ def run(args) -> int:
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
+            # How far apart the three buses' SYNCs reached the emulated drives (the robots' relative timing).
+            "sync_spread_us": sim_status["sync_spread_us"],
             "status_states": list(dict.fromkeys(seen)),  # the distinct states `status` answered, in order
             "telemetry_records": len(records),
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",

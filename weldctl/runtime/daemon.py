@@ -8,6 +8,7 @@ never blocks the cycle.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -98,6 +99,8 @@ class Daemon:
         self.cycle = 0
         self.arc_on = False
         self.period_s = cell.scheduler.period_s
+        self.settle_n = round(cell.control.engage_settle_s / self.period_s)
+        self.settle_cycles = 0
         n = 18
         self.q_fb = np.zeros(n)
         self.q_hold = np.zeros(n)
@@ -114,6 +117,8 @@ class Daemon:
         self.stats = CycleStats(STAGES)
         self.telemetry = None
         self.telemetry_records = 0
+        self.telemetry_last = None  # the newest writer, recording or closed: its counters and error for status
+        self._telemetry_closing: list = []  # stopped writers still flushing / exiting (stepped each cycle)
         self.compute_us = 0.0
         self.overruns = 0
         self.limits = cell.safety
@@ -182,6 +187,9 @@ class Daemon:
         if self.telemetry is not None:
             self.telemetry.close()
             self.telemetry = None
+        for w in self._telemetry_closing:
+            w.close()
+        self._telemetry_closing.clear()
 
     # ------------------------------------------------------------------ commands (from IPC)
     def command(self, cmd: str, args: dict | None = None):
@@ -240,6 +248,7 @@ class Daemon:
             self.cs = self.ctrl.new_state()
             self.cs.phase = ENGAGING
             self.state = "engaging"
+            self.settle_cycles = 0
         elif cmd == "stop":
             self.trip("operator", f"operator stop at cycle {self.cycle}")
         elif cmd == "reset":
@@ -261,18 +270,30 @@ class Daemon:
         from weldctl.runtime.telemetry import TelemetryWriter
         from weldctl.schema import to_plain
 
-        if self.telemetry is not None:
-            self.telemetry.close()
-            self.telemetry = None
         path = args.get("path")
+        if path is not None:
+            if not isinstance(path, str) or not path:
+                raise WeldctlError("record: path must be a non-empty string")
+            # What the writer child would find (it reports failures only later, in status):
+            parent = os.path.dirname(os.path.abspath(path))
+            if os.path.isdir(path) or not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+                raise WeldctlError(f"record: cannot write {path}: not a writable file path")
+        if self.telemetry is not None:
+            # Closing is stepped from the publish slot (flush, EOF, reap): the cycle never waits for the
+            # writer child, which takes tens of ms to write out and exit.
+            self._telemetry_closing.append(self.telemetry)
+            self.telemetry_last = self.telemetry
+            self.telemetry = None
         if path:
-            if not isinstance(path, str):
-                raise WeldctlError("record: path must be a string")
+            # Spawned without waiting for the child to start (~0.1 s of Python start-up); Popen itself
+            # takes 0.5-4 ms here, the one blocking call left in a `record` start.
             self.telemetry = TelemetryWriter.to_process(path, period_s=self.period_s,
                                                         config={"cell": to_plain(self.cell), "source": "daemon"},
-                                                        avoid_cpu=self.cell.scheduler.cpu)
+                                                        avoid_cpu=self.cell.scheduler.cpu, wait_ready=False)
+            self.telemetry_last = self.telemetry
             self.telemetry_records = 0
-        return {"recording": path or None, "dropped": 0 if self.telemetry is None else self.telemetry.dropped}
+        return {"recording": path or None,
+                "dropped": 0 if self.telemetry_last is None else self.telemetry_last.dropped}
 
     def set_command(self, args: dict) -> dict:
         """Change a tunable gain, validated as the configuration is: `{"key": "control.inner.sigma", "value": x}`."""
@@ -467,7 +488,11 @@ class Daemon:
                 return
             self.arc_on = s == "welding"
             if s == "engaging" and cs.ramp >= 1.0:
-                self.state, cs.phase = "welding", WELDING
+                # At the full press for engage_settle_s before the torch starts, as in lockstep: the loops
+                # are still working off the ramp's lag, and the seam's first millimetres would carry it.
+                self.settle_cycles += 1
+                if self.settle_cycles > self.settle_n:
+                    self.state, cs.phase = "welding", WELDING
             elif s == "welding" and cs.k >= self.ctrl.n_samples - 1:
                 self.arc_on = False
                 self.state, cs.phase = "releasing", RELEASING
@@ -596,6 +621,9 @@ class Daemon:
                 g.write(cmd)
             except DriverError as exc:
                 self.trip(f"drive {self.cell.robots[j].name}", str(exc))
+        # Every bus staged first, then the SYNCs back to back: the drives latch at their SYNC, so the gap
+        # between the buses' SYNCs is how far apart the robots move (~5 um of grasp error per 0.1 ms here).
+        for g in self.servos:
             g.sync()
 
     def _publish(self) -> None:
@@ -603,6 +631,10 @@ class Daemon:
             if self.telemetry.append(self.record()):
                 self.telemetry_records += 1
             self.telemetry.flush()
+        if self._telemetry_closing:
+            closing = self._telemetry_closing
+            if closing[0].close_step():
+                closing.pop(0)
 
     # ------------------------------------------------------------------ views
     def record(self) -> dict:
@@ -652,7 +684,9 @@ class Daemon:
             "robots": robots,
             "sensor_age_cycles": self.ft_age.tolist(),
             "telemetry_records": self.telemetry_records,
-            "telemetry_dropped": 0 if self.telemetry is None else self.telemetry.dropped,
+            "telemetry_dropped": 0 if self.telemetry_last is None else self.telemetry_last.dropped,
+            "telemetry_closing": len(self._telemetry_closing),  # files not yet complete on disk
+            "telemetry_error": None if self.telemetry_last is None else self.telemetry_last.error,
             "overruns": self.overruns,
             "compute_us": self.compute_us,
         }

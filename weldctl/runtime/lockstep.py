@@ -68,7 +68,7 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
     state = ctrl.new_state()
 
     hold_n = int(round(spec.timeline.hold_s / period))
-    engage_n = int(round(cell.control.engage_ramp_s / period)) + int(round(spec.timeline.settle_s / period))
+    engage_n = int(round(cell.control.engage_ramp_s / period)) + int(round(cell.control.engage_settle_s / period))
     weld_n = ctrl.n_samples - 1
     release_n = int(round(cell.control.release_ramp_s / period))
     t_weld0 = (hold_n + engage_n) * period

@@ -20,7 +20,6 @@ import fcntl
 import io
 import os
 import select
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -77,37 +76,90 @@ class _FdSink:
 
 
 class _ProcessSink(_FdSink):
-    """A child process copying a pipe to a file; the pipe's write end is non-blocking here."""
+    """A child process copying a pipe to a file; the pipe's write end is non-blocking here.
 
-    def __init__(self, path: Path, avoid_cpu: int = -1, ready_timeout_s: float = 10.0) -> None:
-        cmd = [sys.executable, "-m", "weldctl.runtime.telemetry", os.fspath(path), "--avoid-cpu", str(avoid_cpu)]
+    Spawned with posix_spawn so the child is SCHED_OTHER from its first instruction: a daemon running
+    SCHED_FIFO would otherwise hand its priority to ~0.1 s of Python start-up, which on two cores starves
+    the daemon or the simulated cell."""
+
+    def __init__(self, path: Path, avoid_cpu: int = -1, ready_timeout_s: float = 10.0, wait_ready: bool = True) -> None:
+        """Start the writer child. wait_ready: block until it has opened the file (up to ready_timeout_s),
+        else return at once (the daemon's cycle) and let `poll_exit()` report a child that could not."""
+        self.path = path
+        self.error: str | None = None
+        self.returncode: int | None = None
+        argv = [sys.executable, "-m", "weldctl.runtime.telemetry", os.fspath(path), "--avoid-cpu", str(avoid_cpu)]
+        in_r, in_w = os.pipe()
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        actions = [(os.POSIX_SPAWN_DUP2, in_r, 0), (os.POSIX_SPAWN_DUP2, out_w, 1), (os.POSIX_SPAWN_DUP2, err_w, 2)]
         try:
-            # A new session: a Ctrl-C aimed at the daemon's terminal must not kill the writer before it drains.
-            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.PIPE, close_fds=True, start_new_session=True)
+            # setsid: a Ctrl-C aimed at the daemon's terminal must not kill the writer before it drains.
+            self.pid = os.posix_spawn(sys.executable, argv, os.environ, file_actions=actions, setsid=True,
+                                      setsigmask=(), scheduler=(os.SCHED_OTHER, os.sched_param(0)))
         except OSError as exc:
+            for fd in (in_w, out_r, err_r):
+                os.close(fd)
             raise WeldctlError(f"cannot start the telemetry writer process: {exc}") from exc
-        ready, _, _ = select.select([self.proc.stdout], [], [], ready_timeout_s)
-        line = self.proc.stdout.readline() if ready else b""
-        if line.strip() != b"ready":
-            self.proc.kill()
-            err = self.proc.communicate(timeout=5)[1].decode(errors="replace").strip()
-            raise WeldctlError(f"telemetry writer for {path} did not start: {err or 'no reply'}")
-        fd = self.proc.stdin.fileno()
+        finally:
+            for fd in (in_r, out_w, err_w):
+                os.close(fd)
+        self._out, self._err = out_r, err_r
+        if wait_ready:
+            ready, _, _ = select.select([out_r], [], [], ready_timeout_s)
+            line = os.read(out_r, 64) if ready else b""
+            if line.strip() != b"ready":
+                os.close(in_w)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, 9)
+                os.waitpid(self.pid, 0)
+                err = self._stderr_text()
+                self._close_reads()
+                raise WeldctlError(f"telemetry writer for {path} did not start: {err or 'no reply'}")
         with contextlib.suppress(OSError):  # a smaller pipe only means earlier drops
-            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-        super().__init__(fd, owns_fd=False)
+            fcntl.fcntl(in_w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        super().__init__(in_w, owns_fd=True)
+
+    def _stderr_text(self) -> str:
+        os.set_blocking(self._err, False)
+        try:
+            return os.read(self._err, 4096).decode(errors="replace").strip()
+        except OSError:
+            return ""
+
+    def _close_reads(self) -> None:
+        for fd in (self._out, self._err):
+            if fd >= 0:
+                os.close(fd)
+        self._out = self._err = -1
+
+    def end_input(self) -> None:
+        """EOF to the child (never blocks: closing a pipe's write end); it writes what it has and exits."""
+        _FdSink.close(self)
+
+    def poll_exit(self) -> bool:
+        """True once the child has exited (reaped, pipes closed; `error` names a failure). Never blocks."""
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid == 0:
+                return False
+            self.returncode = os.waitstatus_to_exitcode(status)
+            if self.returncode != 0:
+                self.error = (f"telemetry writer for {self.path} exited with {self.returncode}: "
+                              f"{self._stderr_text() or 'no message'}")
+            self._close_reads()
+        return True
 
     def close(self) -> None:
-        self.proc.stdin.close()  # EOF: the child writes what it has and exits
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        self.proc.stdout.close()
-        self.proc.stderr.close()
-        self.fd = -1
+        """EOF, then wait for the child (up to 10 s, then kill it). Blocks; not for the cycle."""
+        self.end_input()
+        deadline = time.monotonic() + 10.0
+        while not self.poll_exit():
+            if time.monotonic() > deadline:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, 9)
+                deadline = float("inf")
+            time.sleep(0.005)
 
 
 class _StreamSink:
@@ -154,6 +206,7 @@ class TelemetryWriter:
         self.write_errors = 0
         self.bytes_written = 0
         self._closed = False
+        self._closed_input = False  # close_step() started: records are refused
         header = self._packer.pack(make_header(period_s, config))
         if len(header) > buffer_bytes:
             raise WeldctlError(f"telemetry header of {len(header)} bytes above buffer_bytes = {buffer_bytes}")
@@ -162,10 +215,13 @@ class TelemetryWriter:
 
     @classmethod
     def to_process(cls, path: str | os.PathLike, *, period_s: float, config: dict, avoid_cpu: int = -1,
-                   **kw) -> TelemetryWriter:
-        """Stream to `path` through a writer child process (the real-time choice). Setup blocks briefly.
-        `avoid_cpu` keeps the child off the cycle's CPU."""
-        return cls(_ProcessSink(Path(path), avoid_cpu), period_s=period_s, config=config, **kw)
+                   wait_ready: bool = True, **kw) -> TelemetryWriter:
+        """Stream to `path` through a writer child process (the real-time choice). `avoid_cpu` keeps the
+        child off the cycle's CPU. wait_ready True blocks until the child has opened the file (~0.1 s) and
+        raises if it could not; False only spawns it (0.5-4 ms here): the cycle's choice, with
+        `close_step()` to finish and `error` for a child that failed."""
+        sink = _ProcessSink(Path(path), avoid_cpu, wait_ready=wait_ready)
+        return cls(sink, period_s=period_s, config=config, **kw)
 
     @classmethod
     def to_fd(cls, fd: int, *, period_s: float, config: dict, owns_fd: bool = True, **kw) -> TelemetryWriter:
@@ -200,6 +256,9 @@ class TelemetryWriter:
     def append(self, record: dict) -> bool:
         """Queue one cycle's record; False (and counted) when it was dropped. Real-time safe: packs into
         the preallocated buffer, never waits, never raises for a bad record (counted in pack_errors)."""
+        if self._closed_input:
+            self.dropped += 1
+            return False
         try:
             packed = self._packer.pack(record)
         except Exception:
@@ -250,6 +309,32 @@ class TelemetryWriter:
         return {"records": self.records, "dropped": self.dropped, "pack_errors": self.pack_errors,
                 "write_errors": self.write_errors, "bytes_written": self.bytes_written,
                 "buffered_bytes": self._fill}
+
+    def close_step(self) -> bool:
+        """One non-blocking step of closing, for the cycle: no more records; flush what the pipe takes;
+        once the buffer is empty, EOF to the writer child; True once the child has exited (the file is
+        complete; `error` says if it failed). Other sinks close at once. Real-time safe."""
+        self._closed_input = True
+        sink = self._sink
+        if not isinstance(sink, _ProcessSink):
+            self.close()
+            return True
+        if sink.fd >= 0:
+            self.flush()
+            if self._fill:
+                return False
+            sink.end_input()
+        if not sink.poll_exit():
+            return False
+        if not self._closed:
+            self._closed = True
+            self._mv.release()
+        return True
+
+    @property
+    def error(self) -> str | None:
+        """Why a writer child failed (it could not open the file, or died), else None."""
+        return getattr(self._sink, "error", None)
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write out the buffer (waiting up to `timeout_s` for the reader), then close the sink. Blocks; not
