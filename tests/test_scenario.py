@@ -7,9 +7,15 @@ from weldctl.errors import ConfigError
 from weldctl.scenario import load_scenario
 
 
-def test_paper_scenario_loads_with_its_overrides():
+def test_paper_scenario_loads_and_keeps_the_cell_files_gains():
+    from weldctl.commands.demo import cell_overrides
+    from weldctl.config import load_cell
+    from weldctl.paths import DEFAULT_CELL
+
     s = load_scenario("paper")
     assert s.cell.control.inner.sigma == 0.1 and s.cell.control.outer.sigma == 0.01
+    # The daemon runs the cell file: the demo's comparison with lockstep is like for like only without overrides.
+    assert cell_overrides(load_cell(DEFAULT_CELL), s.cell) == []
     assert s.base_error[1][:2] == (0.002, 0.002)
     assert {d.axis for d in s.spec.disturbance} == {"x", "y"}
 
@@ -29,3 +35,14 @@ def test_bad_scenario_key_is_named(tmp_path):
                  'duration_s = 1.0\n')
     with pytest.raises(ConfigError, match=r"disturbance\[0\].axis = 'w' must be one of x, y, z"):
         load_scenario(str(p))
+
+
+def test_a_scenario_that_changes_the_cell_is_named_key_by_key(tmp_path):
+    from weldctl.commands.demo import cell_overrides
+    from weldctl.config import load_cell
+    from weldctl.paths import DEFAULT_CELL
+
+    p = tmp_path / "gains.toml"
+    p.write_text('name = "gains"\n[cell.control.inner]\nsigma = 0.05\n[cell.control]\nengage_ramp_s = 2.0\n')
+    s = load_scenario(str(p))
+    assert cell_overrides(load_cell(DEFAULT_CELL), s.cell) == ["control.engage_ramp_s", "control.inner.sigma"]

@@ -17,6 +17,7 @@ def register(subparsers) -> None:
                         "written by `weldctl calibrate-ft`; missing = not yet calibrated (a warning)")
     parser.add_argument("--fifo-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority 1-99 for the cycle (overrides scheduler.fifo_priority; 0 = none)")
+    parser.add_argument("--cpu", type=int, metavar="N", help="pin the cycle to CPU N (overrides scheduler.cpu)")
     parser.add_argument("--max-cycles", type=int, help="stop after N cycles (tests)")
     parser.set_defaults(func=run)
 
@@ -57,6 +58,8 @@ def run(args) -> int:
         if not 0 <= args.fifo_priority <= 99:
             raise ConfigError(f"--fifo-priority = {args.fifo_priority} must be in [0, 99]")
         cell = replace(cell, scheduler=replace(cell.scheduler, fifo_priority=args.fifo_priority))
+    if args.cpu is not None:
+        cell = replace(cell, scheduler=replace(cell.scheduler, cpu=args.cpu))
     plan = Plan.load(args.plan) if args.plan else Planner(cell).plan()
     # A calibration file that is missing is a cell not yet calibrated (first start: run `weldctl calibrate-ft`,
     # which saves it here); one that exists but is malformed is a configuration error, and nothing starts.

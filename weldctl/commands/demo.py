@@ -1,6 +1,7 @@
 """`weldctl demo`: the simulated cell and the daemon as separate processes on loopback, welding the paper's seam."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -96,10 +97,21 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
             "truth_rows": len(rows)}
 
 
+def cell_overrides(file_cell, scenario_cell, prefix: str = "") -> list[str]:
+    """Dotted keys whose value differs between two cells (the file as the daemon loads it, the scenario's merge)."""
+    from weldctl.schema import to_plain
+
+    a, b = (to_plain(file_cell), to_plain(scenario_cell)) if not prefix else (file_cell, scenario_cell)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [k for key in sorted(set(a) | set(b)) for k in cell_overrides(a.get(key), b.get(key), f"{prefix}{key}.")]
+    return [] if a == b else [prefix.rstrip(".")]
+
+
 def run(args) -> int:
     import numpy as np
 
     from weldctl.commands.calibrate_ft import calibrate
+    from weldctl.config import load_cell
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner
     from weldctl.runtime.ipc import IpcClient
@@ -114,6 +126,13 @@ def run(args) -> int:
     sensor_ports = free_ports(2, kind=__import__("socket").SOCK_DGRAM)
     cell_path = cell_toml_with_ports(args.config, work, can_port, sensor_ports)
     scenario = load_scenario(args.scenario, cell_path)
+    changed = cell_overrides(load_cell(cell_path), scenario.cell)
+    if changed:
+        # The daemon runs the cell file; lockstep and the simulated cell would run the scenario's merge.
+        print(f"weldctl demo: scenario {args.scenario!r} changes the cell the daemon runs ({', '.join(changed)}); "
+              "put those settings in the cell file so the daemon and lockstep run the same controller",
+              file=sys.stderr)
+        return 2
     say(f"demo: planning the weld ({work})")
     plan = Planner(scenario.cell).plan(optimise=False)
     plan.save(work / "plan")
@@ -124,13 +143,20 @@ def run(args) -> int:
     completed = False
     try:
         say("demo: starting sim-cell and the daemon")
+        # Two real-time processes on one CPU share its RT budget (sched_rt_runtime_us: 95 % of each second);
+        # once they use it up the kernel throttles both for the rest of the second, up to 50 ms, which the
+        # drives' watchdogs take for a lost master. Each gets a CPU of its own where there are two.
+        cpus = sorted(os.sched_getaffinity(0))
+        cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
         # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
-                        "--released", "--fifo-priority", str(max(0, args.fifo_priority - 10))],
+                        "--released", "--fifo-priority", str(max(0, args.fifo_priority - 10)),
+                        "--cpu", str(cpu_cell)],
                        work / "sim-cell.log", "sim-cell ready")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
-                         "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority)],
+                         "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority),
+                         "--cpu", str(cpu_daemon)],
                         work / "daemon.log", "weldctl daemon ready")
         seen: list[str] = []  # every state `status` reported over the socket, in order
         with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
@@ -222,6 +248,9 @@ def run(args) -> int:
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
             # How far apart the three buses' SYNCs reached the emulated drives (the robots' relative timing).
             "sync_spread_us": sim_status["sync_spread_us"],
+            # The simulated cell's own loop: late ticks taken in one chunk, dropped backlogs, wall - plant time.
+            "sim_cell": {k: sim_status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s",
+                                                    "tick_work_max_s", "tick_work_mean_s", "cpu_fraction")},
             "status_states": list(dict.fromkeys(seen)),  # the distinct states `status` answered, in order
             "telemetry_records": len(records),
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",

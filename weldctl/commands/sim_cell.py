@@ -30,6 +30,9 @@ def register(subparsers) -> None:
     parser.add_argument("--fifo-priority", type=int, default=0, metavar="N",
                         help="SCHED_FIFO priority 1-99 for the simulated cell's loop (0 = none): emulated hardware "
                              "should not stall for tens of ms (the drives' watchdogs take that for a lost master)")
+    parser.add_argument("--cpu", type=int, default=-1, metavar="N",
+                        help="pin the simulated cell to CPU N (-1 = no pinning); `weldctl demo` keeps it off the "
+                             "daemon's CPU")
     parser.add_argument("--released", action="store_true",
                         help="start with both grippers open, the pipes in their fixture (F/T calibration); the "
                              "control commands `grasp` and `release` switch later")
@@ -75,7 +78,7 @@ def run(args) -> int:
         if not 0 <= args.fifo_priority <= 99:
             print(f"sim-cell: --fifo-priority = {args.fifo_priority} must be in [0, 99]", file=sys.stderr)
             return 2
-        for w in apply_realtime(timer_slack_ns=1, fifo_priority=args.fifo_priority):
+        for w in apply_realtime(timer_slack_ns=1, fifo_priority=args.fifo_priority, cpu=args.cpu):
             print(f"sim-cell: warning: {w}", file=sys.stderr)
         try:
             cell.open()
