@@ -400,7 +400,11 @@ class SimCell:
         # interpolation does between them; a 1 ms staircase rings the stiff wrists at 1 kHz.
         q_prev = self._q_prev
         q_prev[:] = self._q_cmd
-        q_cmd = self._commands(now_s)
+        # The setpoints at the chunk's end in PLANT time: after a stall the plant catches up through the
+        # setpoints it missed rather than jumping to the wall clock's (a 30 ms stall would otherwise show
+        # up as 30 ms of following error and trip the drives' window).
+        t_end = self.t0_s + (self.ticks + self.ticks_skipped + n_ticks) * self.tick_s if self._opened else now_s
+        q_cmd = self._commands(min(now_s, t_end))
         self.plant.step(self.plant.t_s, q_cmd, n_ticks * self.tick_s, ramp_from=q_prev)
         self.ticks += n_ticks
         self._feedback()
@@ -436,9 +440,11 @@ class SimCell:
                     ax.ip_to, ax.ip_t0 = ref, t_sync
                     ax.ip_s = _interpolation_period_s(d)
                 ax.cmd = _ramp_at(ax, now_s)
+                d.demand_counts = ax.cmd  # the drive's following-error check compares the demand
             else:
                 # Stop ramps are the drive's own setpoint; without torque the brake holds the axis.
                 ax.cmd = d.target_counts if state in _TORQUE_RAMP_STATES else d.pos_counts
+                d.demand_counts = None
                 ax.ref_seen = ax.ip_from = ax.ip_to = ax.cmd
             q_cmd[ax.j] = ax.cmd / ax.cpr
         return q_cmd

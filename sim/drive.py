@@ -259,6 +259,7 @@ class CiA402Drive:
         self._fault_injected = False
         self._fe_since: float | None = None
         self._fe_active = False
+        self.demand_counts: float | None = None  # set by a host that interpolates (sim-cell), see above
         self._ref = self.pos_counts
         self._ramp_vel: float | None = None
         self._ramp_decel = 0.0
@@ -540,7 +541,10 @@ class CiA402Drive:
             self._fe_since = None  # bit 13 stays latched through the fault until fault reset
             return
         window = self._e_fe_window.value
-        err = abs(self._ref - self.pos_counts)
+        # A host that interpolates the CSP targets itself (sim-cell) says what the position demand is now;
+        # a real drive compares its interpolated demand, not the target latched for the end of the period.
+        demand = self._ref if self.demand_counts is None else self.demand_counts
+        err = abs(demand - self.pos_counts)
         if window == 0xFFFFFFFF or err <= window:
             self._fe_since, self._fe_active = None, False
             return

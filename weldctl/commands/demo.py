@@ -143,15 +143,17 @@ def run(args) -> int:
     completed = False
     try:
         say("demo: starting sim-cell and the daemon")
-        # Two real-time processes on one CPU share its RT budget (sched_rt_runtime_us: 95 % of each second);
-        # once they use it up the kernel throttles both for the rest of the second, up to 50 ms, which the
-        # drives' watchdogs take for a lost master. Each gets a CPU of its own where there are two.
+        # Real-time tasks on one CPU share its RT budget (sched_rt_runtime_us: 950 ms of each 1 s, per CPU
+        # here: a SCHED_FIFO busy loop on this machine stops for 50.1 ms at every second). The simulated
+        # cell uses 60-70 % of a CPU and more while it catches up, so under SCHED_FIFO it could use up the
+        # budget and stall 50 ms, which the daemon sees as stale feedback and silent sensors. So the cell
+        # runs SCHED_OTHER on a CPU of its own, and the daemon (~20 % of a CPU) SCHED_FIFO on the other.
         cpus = sorted(os.sched_getaffinity(0))
         cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
         # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
-                        "--released", "--fifo-priority", str(max(0, args.fifo_priority - 10)),
+                        "--released", "--fifo-priority", "0",
                         "--cpu", str(cpu_cell)],
                        work / "sim-cell.log", "sim-cell ready")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
@@ -267,6 +269,15 @@ def run(args) -> int:
             summary["plots"] = [str(fig12_internal(records, Path(args.plots)))]
     except (WeldctlError, RuntimeError, OSError) as exc:
         print(f"weldctl demo: {exc}", file=sys.stderr)
+        try:  # what the daemon's loop saw, for the post-mortem (it may be gone)
+            with IpcClient(sock, timeout_s=2.0) as client:
+                st = client.call("stats")
+            summary["stats_at_failure"] = {"lateness_us": st["lateness"], "compute_us": st["compute"],
+                                           "ipc_max_us": st["ipc_max_us"], "ipc_max_cycle": st["ipc_max_cycle"],
+                                           "stage_max_us": {k: v["max_us"] for k, v in st["stages"].items()}}
+            print(f"weldctl demo: daemon loop at failure: {json.dumps(summary['stats_at_failure'])}", file=sys.stderr)
+        except (WeldctlError, OSError, KeyError):
+            pass
     finally:
         rc_d, rc_c = _stop(daemon), _stop(cellp)
         summary["exit_codes"] = {"daemon": rc_d, "sim_cell": rc_c}

@@ -99,6 +99,8 @@ class Daemon:
         self.cycle = 0
         self.arc_on = False
         self.period_s = cell.scheduler.period_s
+        self.ipc_max_ns = 0  # the slowest IPC slot between two cycles (run_forever), for `stats`
+        self.ipc_max_cycle = -1
         self.settle_n = round(cell.control.engage_settle_s / self.period_s)
         self.settle_cycles = 0
         n = 18
@@ -197,7 +199,8 @@ class Daemon:
         if cmd == "status":
             return self.status()
         if cmd == "stats":
-            return {**self.stats.snapshot(), "overruns": self.overruns}
+            return {**self.stats.snapshot(), "overruns": self.overruns,
+                    "ipc_max_us": self.ipc_max_ns / 1e3, "ipc_max_cycle": self.ipc_max_cycle}
         if cmd == "record":
             return self.record_command(args or {})
         if cmd == "set":
@@ -714,7 +717,11 @@ def run_forever(daemon: Daemon, scheduler, server=None, notifier=None, max_cycle
             daemon.overruns = scheduler.overruns
             daemon.step()
             if server is not None:
+                t_ipc = time.perf_counter_ns()
                 server.poll(budget)
+                ipc_ns = time.perf_counter_ns() - t_ipc
+                if ipc_ns > daemon.ipc_max_ns:  # the slowest IPC slot and the cycle it delayed
+                    daemon.ipc_max_ns, daemon.ipc_max_cycle = ipc_ns, daemon.cycle
             if notifier is not None and daemon.cycle % 100 == 0:
                 notifier.watchdog()
             gc_budget.step()
