@@ -1,5 +1,6 @@
 """The daemon's cycle and state machine in lockstep on the plant (in-process drivers, no clock)."""
 
+import os
 import time
 
 import numpy as np
@@ -133,13 +134,17 @@ def test_set_validates_like_the_config(planned):
         c.daemon.command("set", {"key": "control.mode", "value": 1})
 
 
-def test_record_stop_is_finished_by_the_cycle_and_the_file_is_complete(planned, tmp_path):
+@pytest.mark.parametrize("service", [False, True])
+def test_record_stop_is_finished_by_the_cycle_and_the_file_is_complete(planned, tmp_path, service):
     """`record` never waits for the writer child: stopping hands the file to the publish slot, which
-    flushes, ends the pipe and reaps the child; status says when the file is complete."""
-    from weldctl.runtime.telemetry import read_telemetry
+    flushes, ends the pipe and reaps the child (or has the daemon's TelemetryService close it); status says
+    when the file is complete."""
+    from weldctl.runtime.telemetry import TelemetryService, read_telemetry
 
     c = Cell(*planned)
     d = c.daemon
+    if service:
+        d.telemetry_service = TelemetryService()
     with pytest.raises(WeldctlError, match="cannot write"):
         d.command("record", {"path": str(tmp_path / "no-such-dir" / "t.msgpack")})
     path = tmp_path / "t.msgpack"
@@ -156,3 +161,54 @@ def test_record_stop_is_finished_by_the_cycle_and_the_file_is_complete(planned, 
     _, recs = read_telemetry(path)
     assert len(recs) == records == 50
     assert [r["cycle"] for r in recs] == list(range(recs[0]["cycle"], recs[0]["cycle"] + 50))
+    if service:
+        pid = d.telemetry_service.child.pid
+        d.close()  # the service goes with the daemon
+        with pytest.raises(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)  # reaped
+
+
+_NO_LAZY_COMPILE = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from numba.core.registry import CPUDispatcher
+import weldctl.control.kernels as ck
+import weldctl.runtime.safety as sf
+from weldctl.planning.plan import Planner
+from weldctl.scenario import load_scenario
+from test_daemon_lockstep import Cell
+
+def signatures():
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in (ck, sf) for k, v in vars(m).items()
+            if isinstance(v, CPUDispatcher)}
+
+scenario = load_scenario("paper")
+planner = Planner(scenario.cell)
+c = Cell(scenario, planner, planner.plan(optimise=False))
+before = signatures()
+c.weld_until_welding()
+c.run(n=100)
+c.daemon.command("stop")
+c.run(until="fault")
+c.daemon.command("reset")
+print(json.dumps({"before": before, "after": signatures()}))
+"""
+
+
+def test_no_kernel_compiles_inside_the_cycle():
+    """Construction warms every kernel the cycle uses: in a fresh interpreter (this process has compiled
+    everything already) a whole weld and a stop add no signature to any kernel, so no cycle ever stalls for
+    numba (a compile takes seconds, loading one from the on-disk cache milliseconds)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", _NO_LAZY_COMPILE, str(Path(__file__).parent)], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    before, after = res["before"], res["after"]
+    # Helpers called only from other kernels are compiled inside them and keep 0 signatures of their own.
+    assert len(before) >= 20 and sum(n >= 1 for n in before.values()) >= 8, before
+    assert after == before, {k: (before[k], after[k]) for k in before if after[k] != before[k]}

@@ -191,3 +191,74 @@ def test_unready_writer_reports_an_unwritable_path_later(tmp_path, alarm):
     while not w.close_step():
         time.sleep(0.005)
     assert "missing" in w.error and "cannot open" in w.error
+
+
+def _close_all(writers, limit_s=30.0):
+    end = time.monotonic() + limit_s
+    done = [False] * len(writers)
+    while not all(done) and time.monotonic() < end:
+        done = [d or w.close_step() for d, w in zip(done, writers, strict=True)]
+        time.sleep(0.002)
+    return done
+
+
+def test_service_writes_overlapping_files_through_one_child(tmp_path, alarm):
+    """One service child, two files: the first still closing while the second records."""
+    from weldctl.runtime.telemetry import TelemetryService
+
+    svc = TelemetryService()
+    try:
+        pid = svc.child.pid
+        a = TelemetryWriter.to_service(svc, tmp_path / "a.wtl", period_s=0.005, config=CONFIG)
+        for k in range(1500):
+            a.append(record(k))
+            a.flush()
+        assert not a.close_step()  # its CLOSE is only queued: the service has not answered yet
+        b = TelemetryWriter.to_service(svc, tmp_path / "b.wtl", period_s=0.005, config={"other": 1})
+        for k in range(700):
+            b.append(record(10_000 + k))
+            b.flush()
+            a.close_step()
+        assert _close_all([a, b]) == [True, True]
+        assert a.error is None and b.error is None and svc.child.pid == pid  # no new process
+        ha, ra = read_telemetry(tmp_path / "a.wtl")
+        hb, rb = read_telemetry(tmp_path / "b.wtl")
+        assert ha["config"] == CONFIG and hb["config"] == {"other": 1}
+        assert [r["cycle"] for r in ra] == list(range(1500))
+        assert [r["cycle"] for r in rb] == list(range(10_000, 10_700))
+    finally:
+        svc.close()
+    assert svc.child.returncode == 0
+
+
+def test_service_reports_an_unwritable_path_and_keeps_serving(tmp_path, alarm):
+    from weldctl.runtime.telemetry import TelemetryService
+
+    svc = TelemetryService()
+    try:
+        bad = TelemetryWriter.to_service(svc, tmp_path / "missing" / "t.wtl", period_s=0.005, config=CONFIG)
+        bad.append(record(0))
+        assert _close_all([bad]) == [True]
+        assert "missing" in bad.error and "cannot open" in bad.error
+        good = TelemetryWriter.to_service(svc, tmp_path / "t.wtl", period_s=0.005, config=CONFIG)
+        good.append(record(1))
+        assert _close_all([good]) == [True] and good.error is None
+        assert [r["cycle"] for r in read_telemetry(tmp_path / "t.wtl")[1]] == [1]
+    finally:
+        svc.close()
+
+
+def test_a_dead_service_is_an_error_not_a_hang(tmp_path, alarm):
+    from weldctl.runtime.telemetry import TelemetryService
+
+    svc = TelemetryService()
+    w = TelemetryWriter.to_service(svc, tmp_path / "t.wtl", period_s=0.005, config=CONFIG)
+    os.kill(svc.child.pid, signal.SIGKILL)
+    end = time.monotonic() + 10
+    while svc.error is None and time.monotonic() < end:
+        w.append(record(0))
+        w.flush()
+        time.sleep(0.005)
+    assert svc.error is not None and "telemetry service" in svc.error
+    assert _close_all([w]) == [True] and w.error is not None
+    svc.close()

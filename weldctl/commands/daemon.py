@@ -45,6 +45,7 @@ def run(args) -> int:
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.daemon import Daemon, run_forever
     from weldctl.runtime.ipc import IpcServer
+    from weldctl.runtime.planner_service import PlannerService
     from weldctl.runtime.scheduler import Scheduler, apply_realtime_config
     from weldctl.runtime.sdnotify import Notifier
 
@@ -69,8 +70,15 @@ def run(args) -> int:
               "wrenches include gripper weight and bias until `weldctl calibrate-ft` runs", file=sys.stderr)
     sensors = [make_sensor(cell, cell.sensor_for(r.name)) for r in cell.transfer]
     servos = [make_servo_group(cell, r) for r in cell.robots]
-    daemon = Daemon(cell, plan, sensors, servos, gravity)
+    # The held-workpiece approach is planned in this child (~10 ms a plan: two cycles), started before the
+    # loop and kept off the cycle's CPU; it loads the cell while the drivers come up.
+    planner = PlannerService(cell.source, avoid_cpu=cell.scheduler.cpu)
+    daemon = Daemon(cell, plan, sensors, servos, gravity, planner=planner)
     daemon.gravity_path = args.gravity  # `gravity` with save=true writes the new calibration here
+    from weldctl.runtime.telemetry import TelemetryService
+
+    # The telemetry writer child, started now so that `record` never spawns a process inside the cycle.
+    daemon.telemetry_service = TelemetryService(avoid_cpu=cell.scheduler.cpu)
     notifier = Notifier()
     stop = {"flag": False}
 
@@ -86,6 +94,7 @@ def run(args) -> int:
     try:
         daemon.open()
         server.open()
+        planner.wait_ready()
         for w in apply_realtime_config(cell.scheduler):
             print(f"weldctl daemon: warning: {w}", file=sys.stderr)
         notifier.ready(f"disabled, {cell.scheduler.period_s * 1000:g} ms cycle")
@@ -97,4 +106,5 @@ def run(args) -> int:
         notifier.stopping()
         server.close()
         daemon.close()
+        planner.close()
     return 0

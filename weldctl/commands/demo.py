@@ -177,6 +177,8 @@ def run(args) -> int:
                         return st
                     if st["state"] == "fault":
                         raise WeldctlError(f"daemon fault: {st['fault']['message']}")
+                    if label == "approach" and st.get("approach_error"):  # planned in the daemon's child
+                        raise WeldctlError(st["approach_error"])
                     time.sleep(0.2)
                 raise WeldctlError(f"{label}: still {st['state']} after {STATE_TIMEOUT_S:g} s")
 
@@ -245,6 +247,7 @@ def run(args) -> int:
                                                                 "max_internal_force_error_n", "rms_torch_error_m",
                                                                 "max_torch_error_m") if ls[k]},
             "overruns": stats["overruns"],
+            "ipc_max_us": stats["ipc_max_us"], "ipc_max_cycle": stats["ipc_max_cycle"],  # the slowest IPC slot
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],

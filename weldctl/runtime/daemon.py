@@ -85,7 +85,7 @@ class Daemon:
     """The controller of a real (or emulated) cell. Drivers are injected, so tests can use any backend."""
 
     def __init__(self, cell: Cell, plan: Plan, sensors, servos, gravity=None, kin: CellKinematics | None = None,
-                 dio=None):
+                 dio=None, planner=None):
         self.cell = cell
         self.plan = plan
         self.sensors = list(sensors)
@@ -121,6 +121,10 @@ class Daemon:
         self.telemetry_records = 0
         self.telemetry_last = None  # the newest writer, recording or closed: its counters and error for status
         self._telemetry_closing: list = []  # stopped writers still flushing / exiting (stepped each cycle)
+        self.telemetry_service = None  # a TelemetryService started at setup by `weldctl daemon` (else per-file)
+        # Two telemetry buffers (one recording, one closing), zeroed here rather than in a `record` command.
+        self._telemetry_buffers = [bytearray(4 << 20), bytearray(4 << 20)]
+        self._plain_cell = None  # to_plain(self.cell) for telemetry headers, cached until `set` changes the cell
         self.compute_us = 0.0
         self.overruns = 0
         self.limits = cell.safety
@@ -153,6 +157,11 @@ class Daemon:
         self.lim_pos_min, self.lim_pos_max = lim("pos_min_rad"), lim("pos_max_rad")
         self.cal: calibrate.CalibrationRun | None = None  # the last wrist-sensor calibration run
         self.approach_mode = ""  # "object" (workpiece held, closed chain) or "joint" (free robots)
+        # A held approach (~10 ms of planning) goes to this PlannerService child when given, off the cycle;
+        # None plans inline, as lockstep replay and the in-process tests need (exactly deterministic).
+        self.planner = planner
+        self.approach_pending: tuple | None = None  # (request id, state, q_cmd) while the planner works
+        self.approach_error: str | None = None  # the last planned approach that could not start
         self.gravity_path: str | None = None  # where `gravity` with save=true writes the calibration
 
     # ------------------------------------------------------------------ setup (may block)
@@ -192,6 +201,9 @@ class Daemon:
         for w in self._telemetry_closing:
             w.close()
         self._telemetry_closing.clear()
+        if self.telemetry_service is not None:
+            self.telemetry_service.close()
+            self.telemetry_service = None
 
     # ------------------------------------------------------------------ commands (from IPC)
     def command(self, cmd: str, args: dict | None = None):
@@ -211,10 +223,13 @@ class Daemon:
             return self.cal.result(self.kin)
         if cmd not in ACCEPTS[self.state]:
             raise WeldctlError(f"{cmd} refused in state {self.state}")
+        if self.approach_pending is not None and cmd in ("approach", "calibrate", "weld"):
+            raise WeldctlError(f"{cmd} refused: an approach is being planned (stop or disable cancels it)")
         if cmd == "enable":
             self.state, self.enable_cycles = "enabling", 0
             self.drives_disabled = False
         elif cmd == "disable":
+            self.approach_pending = None  # a late reply is ignored
             self._disable_all()
             self.state = "disabled"
         elif cmd == "approach":
@@ -222,6 +237,17 @@ class Daemon:
             # Holding the workpiece (the flanges stand in the grasp relation), the move is made in object space
             # through the closed chain; free robots make one synchronised joint-space move.
             self.approach_mode = "object" if is_held(self.kin, self.q_cmd) else "joint"
+            self.approach_error = None
+            if self.approach_mode == "object" and self.planner is not None:
+                # Only the request here; the move starts from the cycle that reads the reply (_poll_planner).
+                q_start = self.q_cmd.copy()
+                try:
+                    rid = self.planner.request_held_move(q_start, q_goal, self.vel_max, self.acc_max,
+                                                         self.jerk_max, self.period_s)
+                except WeldctlError as exc:  # the planner child is gone: its exit and stderr
+                    raise WeldctlError(f"approach refused: {exc}") from None
+                self.approach_pending = (rid, self.state, q_start)
+                return {"state": self.state, "approach": "planning", "approach_mode": "object (planning)"}
             try:
                 if self.approach_mode == "object":
                     self.move = held_move(self.kin, self.q_cmd.copy(), q_goal, self.vel_max, self.acc_max,
@@ -253,6 +279,7 @@ class Daemon:
             self.state = "engaging"
             self.settle_cycles = 0
         elif cmd == "stop":
+            self.approach_pending = None
             self.trip("operator", f"operator stop at cycle {self.cycle}")
         elif cmd == "reset":
             self.fault = None
@@ -269,7 +296,8 @@ class Daemon:
         self.ctrl.set_gravity(self.gravity)
 
     def record_command(self, args: dict) -> dict:
-        """Start (`path`) or stop (no path) a telemetry file, written by a child process."""
+        """Start (`path`) or stop (no path) a telemetry file, written by a child process (the daemon's
+        TelemetryService where there is one)."""
         from weldctl.runtime.telemetry import TelemetryWriter
         from weldctl.schema import to_plain
 
@@ -288,11 +316,20 @@ class Daemon:
             self.telemetry_last = self.telemetry
             self.telemetry = None
         if path:
-            # Spawned without waiting for the child to start (~0.1 s of Python start-up); Popen itself
-            # takes 0.5-4 ms here, the one blocking call left in a `record` start.
-            self.telemetry = TelemetryWriter.to_process(path, period_s=self.period_s,
-                                                        config={"cell": to_plain(self.cell), "source": "daemon"},
-                                                        avoid_cpu=self.cell.scheduler.cpu, wait_ready=False)
+            if self._plain_cell is None:
+                self._plain_cell = to_plain(self.cell)  # ~1.4 ms: once per configuration, not per file
+            config = {"cell": self._plain_cell, "source": "daemon"}
+            if self.telemetry_service is not None:
+                # The daemon process's writer child, started at setup: no process is spawned in the cycle, and
+                # the buffer comes from the pool allocated at start.
+                pool = self._telemetry_buffers
+                self.telemetry = TelemetryWriter.to_service(self.telemetry_service, path, period_s=self.period_s,
+                                                            config=config, buffer=pool.pop() if pool else None)
+            else:
+                # In-process use (tests, lockstep rigs): a writer child of its own, spawned here (2-10 ms)
+                # without waiting for its start-up.
+                self.telemetry = TelemetryWriter.to_process(path, period_s=self.period_s, config=config,
+                                                            avoid_cpu=self.cell.scheduler.cpu, wait_ready=False)
             self.telemetry_last = self.telemetry
             self.telemetry_records = 0
         return {"recording": path or None,
@@ -317,6 +354,7 @@ class Daemon:
             raise WeldctlError(f"set: {key} = {value} must be in [0, {bound:.3g}) "
                                "(stability bound lambda*B/(M+lambda*B))")
         self.cell = replace(self.cell, control=replace(c, **{loops[key]: loop}))
+        self._plain_cell = None
         self.ctrl.gains = loop_gains(self.cell)
         return {"key": key, "value": float(value)}
 
@@ -414,6 +452,8 @@ class Daemon:
         st.begin()
         self._read()
         st.lap(READ)
+        if self.approach_pending is not None:
+            self._poll_planner()
         self._update()
         self._check()
         st.lap(CHECK)
@@ -524,6 +564,30 @@ class Daemon:
                     if self.stop_category == 2 or self.settle_cycles > STOP_SETTLE_CYCLES:
                         cs.phase = HOLD
                         self._enter_fault()
+
+    def _poll_planner(self) -> None:
+        """The planned approach's reply, if it has come: the move starts as an inline plan would have started
+        it. Cancelled when the state changed meanwhile. One non-blocking pipe read a cycle while pending."""
+        rid, state, q_start = self.approach_pending
+        if self.state != state:
+            self.approach_pending = None  # stopped, faulted or disabled: a late reply is ignored
+            return
+        for reply in self.planner.poll():
+            if reply.get("id") != rid:
+                continue
+            self.approach_pending = None
+            if not reply.get("ok"):
+                self.approach_error = f"approach refused: {reply.get('error')}"
+            elif not np.array_equal(self.q_cmd, q_start):
+                # Holding, the command does not move; if it did (a braked substitute), the plan would jump.
+                self.approach_error = ("approach refused: the command moved while planning (by "
+                                       f"{np.abs(self.q_cmd - q_start).max():.3g} rad); approach again")
+            else:
+                self.move = reply["q"]
+                self.move_i = 0
+                self.move_stop = None
+                self.state = "moving"
+            return
 
     def _stop_move(self) -> None:
         """Decelerate a joint move along its own samples on the same S-curve as the seam stop."""
@@ -637,7 +701,9 @@ class Daemon:
         if self._telemetry_closing:
             closing = self._telemetry_closing
             if closing[0].close_step():
-                closing.pop(0)
+                done = closing.pop(0)
+                if len(done.buffer) == 4 << 20 and len(self._telemetry_buffers) < 2:
+                    self._telemetry_buffers.append(done.buffer)  # back to the pool
 
     # ------------------------------------------------------------------ views
     def record(self) -> dict:
@@ -676,7 +742,8 @@ class Daemon:
                      "drives_disabled": self.drives_disabled},
             "torch_error_m": self.torch_error_m,
             "calibration": None if self.cal is None else self.cal.progress(),
-            "approach_mode": self.approach_mode,
+            "approach_mode": self.approach_mode + (" (planning)" if self.approach_pending is not None else ""),
+            "approach_error": self.approach_error,
             "inputs": int(self.inputs_mask),
             "cycle": self.cycle,
             "arc": self.arc_on,

@@ -20,6 +20,7 @@ import fcntl
 import io
 import os
 import select
+import struct
 import sys
 import time
 from collections.abc import Iterator
@@ -28,6 +29,7 @@ from pathlib import Path
 import msgpack
 
 from weldctl.errors import WeldctlError
+from weldctl.runtime.child import Child, FrameReader, become_background, frame
 
 FORMAT = "weldctl-telemetry"
 VERSION = 1
@@ -75,91 +77,214 @@ class _FdSink:
         self.fd = -1
 
 
-class _ProcessSink(_FdSink):
-    """A child process copying a pipe to a file; the pipe's write end is non-blocking here.
+class _ProcessSink:
+    """A writer child of its own copying a pipe to one file (`Child`: posix_spawn, SCHED_OTHER, own session);
+    the pipe's write end is non-blocking here. Spawning costs 2-10 ms: the daemon's cycle uses the
+    `TelemetryService` instead, started once at setup."""
 
-    Spawned with posix_spawn so the child is SCHED_OTHER from its first instruction: a daemon running
-    SCHED_FIFO would otherwise hand its priority to ~0.1 s of Python start-up, which on two cores starves
-    the daemon or the simulated cell."""
+    synchronous = False
 
     def __init__(self, path: Path, avoid_cpu: int = -1, ready_timeout_s: float = 10.0, wait_ready: bool = True) -> None:
         """Start the writer child. wait_ready: block until it has opened the file (up to ready_timeout_s),
-        else return at once (the daemon's cycle) and let `poll_exit()` report a child that could not."""
+        else return at once and let `poll_exit()` report a child that could not."""
         self.path = path
         self.error: str | None = None
-        self.returncode: int | None = None
-        argv = [sys.executable, "-m", "weldctl.runtime.telemetry", os.fspath(path), "--avoid-cpu", str(avoid_cpu)]
-        in_r, in_w = os.pipe()
-        out_r, out_w = os.pipe()
-        err_r, err_w = os.pipe()
-        actions = [(os.POSIX_SPAWN_DUP2, in_r, 0), (os.POSIX_SPAWN_DUP2, out_w, 1), (os.POSIX_SPAWN_DUP2, err_w, 2)]
-        try:
-            # setsid: a Ctrl-C aimed at the daemon's terminal must not kill the writer before it drains.
-            self.pid = os.posix_spawn(sys.executable, argv, os.environ, file_actions=actions, setsid=True,
-                                      setsigmask=(), scheduler=(os.SCHED_OTHER, os.sched_param(0)))
-        except OSError as exc:
-            for fd in (in_w, out_r, err_r):
-                os.close(fd)
-            raise WeldctlError(f"cannot start the telemetry writer process: {exc}") from exc
-        finally:
-            for fd in (in_r, out_w, err_w):
-                os.close(fd)
-        self._out, self._err = out_r, err_r
+        self.child = Child("weldctl.runtime.telemetry", [os.fspath(path), "--avoid-cpu", str(avoid_cpu)],
+                           f"telemetry writer for {path}")
         if wait_ready:
-            ready, _, _ = select.select([out_r], [], [], ready_timeout_s)
-            line = os.read(out_r, 64) if ready else b""
+            ready, _, _ = select.select([self.child.stdout_fd], [], [], ready_timeout_s)
+            line = self.child.read(64) if ready else b""
             if line.strip() != b"ready":
-                os.close(in_w)
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(self.pid, 9)
-                os.waitpid(self.pid, 0)
-                err = self._stderr_text()
-                self._close_reads()
+                if not ready:  # no word at all within the timeout: it hangs
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(self.child.pid, 9)
+                while not self.child.poll_exit():
+                    time.sleep(0.005)
+                err = self.child.stderr_text()  # before close() closes the pipe
+                self.child.close()
                 raise WeldctlError(f"telemetry writer for {path} did not start: {err or 'no reply'}")
         with contextlib.suppress(OSError):  # a smaller pipe only means earlier drops
-            fcntl.fcntl(in_w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-        super().__init__(in_w, owns_fd=True)
+            fcntl.fcntl(self.child.stdin_fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
 
-    def _stderr_text(self) -> str:
-        os.set_blocking(self._err, False)
-        try:
-            return os.read(self._err, 4096).decode(errors="replace").strip()
-        except OSError:
-            return ""
+    @property
+    def fd(self) -> int:
+        return self.child.stdin_fd
 
-    def _close_reads(self) -> None:
-        for fd in (self._out, self._err):
-            if fd >= 0:
-                os.close(fd)
-        self._out = self._err = -1
+    def write(self, data: memoryview) -> int:
+        return self.child.write(data)
+
+    def drain(self, data: memoryview, timeout_s: float) -> int:
+        """Write all of `data`, waiting for the child up to `timeout_s`. Blocks; not for the cycle."""
+        done = 0
+        deadline = time.monotonic() + timeout_s
+        while done < len(data):
+            k = self.child.write(data[done:])
+            done += k
+            if k == 0:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                select.select([], [self.child.stdin_fd], [], left)
+        return done
 
     def end_input(self) -> None:
-        """EOF to the child (never blocks: closing a pipe's write end); it writes what it has and exits."""
-        _FdSink.close(self)
+        """EOF to the child (never blocks); it writes what it has and exits."""
+        self.child.end_input()
 
     def poll_exit(self) -> bool:
-        """True once the child has exited (reaped, pipes closed; `error` names a failure). Never blocks."""
-        if self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
-            if pid == 0:
-                return False
-            self.returncode = os.waitstatus_to_exitcode(status)
-            if self.returncode != 0:
-                self.error = (f"telemetry writer for {self.path} exited with {self.returncode}: "
-                              f"{self._stderr_text() or 'no message'}")
-            self._close_reads()
+        """True once the child has exited (reaped; `error` names a failure). Never blocks."""
+        if not self.child.poll_exit():
+            return False
+        self.error = self.error or self.child.error()
         return True
 
     def close(self) -> None:
         """EOF, then wait for the child (up to 10 s, then kill it). Blocks; not for the cycle."""
-        self.end_input()
-        deadline = time.monotonic() + 10.0
+        self.child.end_input()
         while not self.poll_exit():
-            if time.monotonic() > deadline:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(self.pid, 9)
-                deadline = float("inf")
             time.sleep(0.005)
+        self.child.close()
+
+
+# The service's request frames (weldctl.runtime.child framing): u32 length, then kind, file id, data.
+OPEN, DATA, CLOSE = 0, 1, 2
+_SERVICE_HDR = struct.Struct("<IBI")
+
+
+class TelemetryService:
+    """ONE writer child for the daemon's whole life, started at setup: `record` then never spawns a process
+    inside the cycle (2-10 ms here). Several files may be open in it at once (one closing while the next
+    starts). Requests go through a bounded queue that `pump()` moves to the child's pipe without blocking;
+    replies (opened / error / closed, per file id) come back framed on its stdout. Not thread safe."""
+
+    def __init__(self, avoid_cpu: int = -1, queue_bytes: int = 8 << 20) -> None:
+        """Spawn the child. Not real-time safe. `avoid_cpu` keeps it off the cycle's CPU."""
+        self.child = Child("weldctl.runtime.telemetry", ["--service", "--avoid-cpu", str(avoid_cpu)],
+                           "telemetry service")
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(self.child.stdin_fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        self._queue = bytearray()
+        self._queue_max = int(queue_bytes)
+        self._replies = FrameReader()
+        self._events: dict[int, list[dict]] = {}
+        self._next_fid = 1
+        self.error: str | None = None
+
+    def new_file_id(self) -> int:
+        fid = self._next_fid
+        self._next_fid += 1
+        return fid
+
+    def send(self, kind: int, fid: int, data=b"") -> bool:
+        """Queue one request frame whole; False (nothing queued) when the queue has no room. Real-time safe."""
+        n = len(data)
+        if self.error is not None or len(self._queue) + _SERVICE_HDR.size + n > self._queue_max:
+            return False
+        self._queue += _SERVICE_HDR.pack(5 + n, kind, fid)
+        self._queue += data
+        return True
+
+    def pump(self) -> None:
+        """Move what the pipe takes now; collect replies; notice a dead child. Never blocks."""
+        if self.error is not None:
+            return
+        if self._queue:
+            try:
+                k = self.child.write(self._queue)
+            except OSError as exc:
+                self._fail(f"telemetry service: {exc}")
+                return
+            if k:
+                del self._queue[:k]
+        data = self.child.read()
+        if data:
+            try:
+                for f in self._replies.feed(data):
+                    event = msgpack.unpackb(f)
+                    self._events.setdefault(int(event["fid"]), []).append(event)
+            except (WeldctlError, ValueError, KeyError, TypeError, msgpack.UnpackException) as exc:
+                self._fail(f"telemetry service: bad reply: {exc}")
+        if self.child.poll_exit():
+            self._fail(self.child.error() or "telemetry service exited")
+
+    def _fail(self, message: str) -> None:
+        self.error = message
+        self._queue.clear()
+
+    def events(self, fid: int) -> list[dict]:
+        """The replies about file `fid` since the last call (each {"fid", "event", "message"})."""
+        return self._events.pop(fid, [])
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write out the queue (waiting up to timeout_s), EOF, wait for the child. Blocks; shutdown only."""
+        deadline = time.monotonic() + timeout_s
+        while self._queue and self.error is None and time.monotonic() < deadline:
+            self.pump()
+            if self._queue:
+                select.select([], [self.child.stdin_fd], [], max(0.0, deadline - time.monotonic()))
+        self.child.close(max(0.1, deadline - time.monotonic()))
+
+
+class _ServiceSink:
+    """One file of a TelemetryService: `write` queues a DATA frame (all or nothing), `close_step` a CLOSE."""
+
+    synchronous = False
+
+    def __init__(self, service: TelemetryService, path: str | os.PathLike) -> None:
+        self.service = service
+        self.path = os.fspath(path)
+        self.fid = service.new_file_id()
+        self.error: str | None = None
+        self.closed = False
+        self._close_sent = False
+        if not service.send(OPEN, self.fid, os.fsencode(self.path)):
+            raise WeldctlError(f"telemetry service cannot take {self.path}: "
+                               f"{service.error or 'its queue is full'}")
+        service.pump()
+
+    def _poll(self) -> None:
+        for event in self.service.events(self.fid):
+            if event.get("event") == "error" and self.error is None:
+                self.error = f"telemetry file {self.path}: {event.get('message', '')}"
+            elif event.get("event") == "closed":
+                self.closed = True
+        if self.service.error is not None and not self.closed and self.error is None:
+            self.error = self.service.error
+
+    def pump(self) -> None:
+        self.service.pump()
+        self._poll()
+
+    def write(self, data: memoryview) -> int:
+        """All of data queued, or 0 (the queue is full: the writer keeps it). OSError once the file failed."""
+        self.pump()
+        if self.error is not None:
+            raise OSError(self.error)
+        if not self.service.send(DATA, self.fid, data):
+            return 0
+        self.service.pump()
+        return len(data)
+
+    def close_step(self) -> bool:
+        """Queue CLOSE once; True once the service has closed the file (or it failed). Never blocks."""
+        if not self._close_sent and self.error is None:
+            self._close_sent = self.service.send(CLOSE, self.fid)
+        self.pump()
+        return self.closed or self.error is not None
+
+    def drain(self, data: memoryview, timeout_s: float) -> int:
+        """Queue all of data, pumping until there is room (up to timeout_s). Blocks; not for the cycle."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            k = self.write(data)
+            if k or time.monotonic() > deadline:
+                return k
+            time.sleep(0.001)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.close_step() and time.monotonic() < deadline:
+            time.sleep(0.001)
 
 
 class _StreamSink:
@@ -193,10 +318,13 @@ class TelemetryWriter:
     """
 
     def __init__(self, sink, *, period_s: float, config: dict, buffer_bytes: int = 4 << 20,
-                 flush_budget_bytes: int = 1 << 20) -> None:
+                 flush_budget_bytes: int = 1 << 20, buffer: bytearray | None = None) -> None:
+        """`buffer`: a preallocated bytearray to use (its size is the buffer's; `buffer_bytes` ignored), so a
+        recording started inside the cycle does not zero 4 MiB there (~1 ms); free again after close."""
         self._sink = sink
         self._packer = msgpack.Packer(use_bin_type=True)
-        self._buf = bytearray(buffer_bytes)
+        self._buf = buffer if buffer is not None else bytearray(buffer_bytes)
+        buffer_bytes = len(self._buf)
         self._mv = memoryview(self._buf)  # an export pins the bytearray: it can never be reallocated
         self._fill = 0
         self.flush_budget_bytes = int(flush_budget_bytes)
@@ -222,6 +350,13 @@ class TelemetryWriter:
         `close_step()` to finish and `error` for a child that failed."""
         sink = _ProcessSink(Path(path), avoid_cpu, wait_ready=wait_ready)
         return cls(sink, period_s=period_s, config=config, **kw)
+
+    @classmethod
+    def to_service(cls, service: TelemetryService, path: str | os.PathLike, *, period_s: float, config: dict,
+                   **kw) -> TelemetryWriter:
+        """Stream to `path` through the daemon's TelemetryService (opened there; failures show in `error`).
+        Real-time safe apart from the buffer's allocation: no process is spawned."""
+        return cls(_ServiceSink(service, path), period_s=period_s, config=config, **kw)
 
     @classmethod
     def to_fd(cls, fd: int, *, period_s: float, config: dict, owns_fd: bool = True, **kw) -> TelemetryWriter:
@@ -278,6 +413,9 @@ class TelemetryWriter:
         """Move up to `max_bytes` (default flush_budget_bytes) of buffered bytes to the sink; return how many
         went. Real-time safe with a non-blocking sink (writes what the pipe takes now)."""
         if self._fill == 0:
+            pump = getattr(self._sink, "pump", None)
+            if pump is not None:
+                pump()  # the service's queue and replies move on without new records too
             return 0
         budget = self.flush_budget_bytes if max_bytes is None else max_bytes
         n = min(self._fill, budget)
@@ -301,6 +439,11 @@ class TelemetryWriter:
         self.bytes_written += k
 
     @property
+    def buffer(self) -> bytearray:
+        """The bytearray the records are packed into (reusable by a next writer once this one is closed)."""
+        return self._buf
+
+    @property
     def buffered_bytes(self) -> int:
         return self._fill
 
@@ -316,16 +459,21 @@ class TelemetryWriter:
         complete; `error` says if it failed). Other sinks close at once. Real-time safe."""
         self._closed_input = True
         sink = self._sink
-        if not isinstance(sink, _ProcessSink):
+        if isinstance(sink, _ServiceSink):
+            self.flush()
+            if (self._fill and sink.error is None) or not sink.close_step():
+                return False
+        elif not isinstance(sink, _ProcessSink):
             self.close()
             return True
-        if sink.fd >= 0:
-            self.flush()
-            if self._fill:
+        else:
+            if sink.fd >= 0:
+                self.flush()
+                if self._fill:
+                    return False
+                sink.end_input()
+            if not sink.poll_exit():
                 return False
-            sink.end_input()
-        if not sink.poll_exit():
-            return False
         if not self._closed:
             self._closed = True
             self._mv.release()
@@ -435,18 +583,16 @@ def _writer_main(argv: list[str]) -> int:
     import argparse
 
     parser = argparse.ArgumentParser(prog="weldctl-telemetry-writer")
-    parser.add_argument("path")
+    parser.add_argument("path", nargs="?")
+    parser.add_argument("--service", action="store_true", help="serve framed OPEN/DATA/CLOSE requests")
     parser.add_argument("--avoid-cpu", type=int, default=-1)
     args = parser.parse_args(argv)
-    # A child inherits SCHED_FIFO and the CPU pinning of the daemon: give both up first.
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError, AttributeError):
-        cpus = set(range(os.cpu_count() or 1)) - {args.avoid_cpu}
-        if cpus:
-            os.sched_setaffinity(0, cpus)
-    with contextlib.suppress(OSError):
-        os.nice(5)
+    become_background(args.avoid_cpu)
+    stdin = sys.stdin.buffer.raw if hasattr(sys.stdin.buffer, "raw") else sys.stdin.buffer
+    if args.service:
+        return _service_loop(stdin, sys.stdout.buffer)
+    if not args.path:
+        parser.error("a path, or --service")
     try:
         out = open(args.path, "wb")
     except OSError as exc:
@@ -454,7 +600,6 @@ def _writer_main(argv: list[str]) -> int:
         return 1
     sys.stdout.write("ready\n")
     sys.stdout.flush()
-    stdin = sys.stdin.buffer.raw if hasattr(sys.stdin.buffer, "raw") else sys.stdin.buffer
     with out:
         while True:
             chunk = stdin.read(READ_CHUNK)
@@ -462,6 +607,49 @@ def _writer_main(argv: list[str]) -> int:
                 break
             out.write(chunk)
             out.flush()  # into the page cache now, so a daemon crash loses at most the pipe's content
+    return 0
+
+
+def _service_loop(stdin, stdout) -> int:
+    """The service child: OPEN / DATA / CLOSE frames until EOF; a reply frame per OPEN (opened or error),
+    per CLOSE (closed) and per failed write (error; the file is then dropped). Data of an unknown file
+    (its open failed) is discarded."""
+    files: dict[int, object] = {}
+    reader = FrameReader()
+
+    def reply(fid: int, event: str, message: str = "") -> None:
+        stdout.write(frame(msgpack.packb({"fid": fid, "event": event, "message": message})))
+        stdout.flush()
+
+    while True:
+        chunk = stdin.read(READ_CHUNK)
+        if not chunk:
+            break
+        for f in reader.feed(chunk):
+            if len(f) < 5:
+                continue
+            kind, fid = f[0], struct.unpack_from("<I", f, 1)[0]
+            if kind == OPEN:
+                path = os.fsdecode(f[5:])
+                try:
+                    files[fid] = open(path, "wb")
+                    reply(fid, "opened")
+                except OSError as exc:
+                    reply(fid, "error", f"cannot open {path}: {exc}")
+            elif kind == DATA and fid in files:
+                try:
+                    files[fid].write(f[5:])
+                    files[fid].flush()  # into the page cache now: a daemon crash loses at most the queue
+                except OSError as exc:
+                    files.pop(fid).close()
+                    reply(fid, "error", f"write failed: {exc}")
+            elif kind == CLOSE:
+                fh = files.pop(fid, None)
+                if fh is not None:
+                    fh.close()
+                reply(fid, "closed")
+    for fh in files.values():
+        fh.close()
     return 0
 
 
