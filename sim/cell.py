@@ -64,6 +64,10 @@ MAX_CHUNK_TICKS = 5  # a late wake-up steps at most this many ticks at once (one
 # sharing two cores with other work stall now and then for 15-20 ms; a real drive on a real bus would use
 # 3. A dead master is still caught by the heartbeat consumer (30 ms) within the 50 ms the issue asks for.
 SIM_SYNC_TIMEOUT_FACTOR = 8.0
+# The drives' heartbeat consumer waits at least this long (the master configures 3 x 10 ms = 30 ms): the same
+# allowance as the SYNC watchdog's, for the same stalls (a 26 ms one between two 10 ms heartbeats has tripped
+# 30 ms in `weldctl demo` here). A dead master is caught by the 40 ms SYNC watchdog first, within the 50 ms.
+SIM_HEARTBEAT_MIN_MS = 45
 # Plant truth rows for `weldctl demo` (CLOCK_MONOTONIC, internal wrench in m, torch tip and object pose in
 # the world): every 5 ms, the last 5 minutes of them (11 MB).
 TRUTH_EVERY_S = 0.005
@@ -204,7 +208,7 @@ class SimCell:
                     servo_bandwidth_hz=0.0, damping=1.0,  # the plant is the servo (module docstring)
                     following_error_window_counts=min(0xFFFFFFFE, round(d.following_error_max_rad * abs(cpr))),
                     initial_pos_counts=round(pos), seed=spec.seed * 1000 + j,
-                    sync_timeout_factor=SIM_SYNC_TIMEOUT_FACTOR)
+                    sync_timeout_factor=SIM_SYNC_TIMEOUT_FACTOR, heartbeat_consumer_min_ms=SIM_HEARTBEAT_MIN_MS)
                 drive = CiA402Drive(nid, cfg)
                 drive.pos_counts = pos
                 drive_bus.drives[nid] = drive

@@ -87,6 +87,7 @@ class DriveConfig:
     initial_pos_counts: int = 0
     boot_time_s: float = 0.0  # NOT READY TO SWITCH ON -> SWITCH ON DISABLED after power-on
     sync_timeout_factor: float = 3.0  # SYNC loss after this many 0x1006 periods without SYNC
+    heartbeat_consumer_min_ms: int = 0  # the consumer time is at least this (0: exactly as 0x1016 says)
     ramp_substep_s: float = 0.001  # integration substep while a stop ramp runs
     seed: int = 0
     vendor_id: int = 0x00000A11
@@ -573,6 +574,8 @@ class CiA402Drive:
     def _watchdogs(self, now: float) -> None:
         hb = self._e_hb_consumer.value
         hb_ms = hb & 0xFFFF
+        if hb_ms:
+            hb_ms = max(hb_ms, self.config.heartbeat_consumer_min_ms)
         if self._hb_armed and hb_ms and now - self._hb_last_t > hb_ms / 1000.0:
             self._hb_armed = False  # re-armed by the next heartbeat (CiA 301)
             self._emcy(EMCY_HEARTBEAT, 0x11, b"", now)

@@ -222,8 +222,8 @@ def test_following_error_fault_with_emcy_8611():
     assert r.d.statusword & (1 << 13)
 
 
-def _watchdog_rig():
-    r = enabled_rig()
+def _watchdog_rig(**config):
+    r = enabled_rig(**config)
     r.sdo_write(0x1006, 0, "I", 5000)
     r.sdo_write(0x1016, 1, "I", (0x7F << 16) | 30)
     r.sdo_write(0x6007, 0, "h", 3)
@@ -254,6 +254,17 @@ def test_heartbeat_loss_alone_quick_stops():
         r.cycle(0x0F, 0, dt=0.001)  # SYNC keeps coming, heartbeat does not
     assert r.d.state is S.QUICK_STOP_ACTIVE
     assert 0.030 <= r.t - t_last_beat <= 0.0315  # consumer time 30 ms, checked every 1 ms
+    assert r.emcy_codes()[-1] == 0x8130
+
+
+def test_heartbeat_consumer_floor_of_the_simulated_cell():
+    """sim-cell's drives wait at least heartbeat_consumer_min_ms (45) although the master configured 30 ms."""
+    r = _watchdog_rig(heartbeat_consumer_min_ms=45)
+    t_last_beat = r.t - 0.010
+    while r.d.state is S.OPERATION_ENABLED and r.t - t_last_beat < 0.2:
+        r.cycle(0x0F, 0, dt=0.001)
+    assert r.d.state is S.QUICK_STOP_ACTIVE
+    assert 0.045 <= r.t - t_last_beat <= 0.0465
     assert r.emcy_codes()[-1] == 0x8130
 
 
