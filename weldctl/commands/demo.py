@@ -18,6 +18,7 @@ STATE_TIMEOUT_S = 120.0
 # it: it stands for hardware, which does not stall for the 30-40 ms its drives' watchdogs take for a lost master
 # (it did, time-shared, while other work loaded both cores). The kernel's RT throttling keeps 5 % for others.
 DEMO_FIFO_PRIORITY = 50
+SIM_CELL_NICE = -10  # the simulated cell's CPU is shared with the demo itself and the daemon's helper processes
 
 
 def register(subparsers) -> None:
@@ -156,6 +157,10 @@ def run(args) -> int:
                         "--released", "--fifo-priority", "0",
                         "--cpu", str(cpu_cell)],
                        work / "sim-cell.log", "sim-cell ready")
+        try:  # SCHED_OTHER, so at least ahead of the other time-shared processes on its CPU (needs privilege)
+            os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
+        except OSError as exc:
+            say(f"demo: sim-cell stays at nice 0 ({exc})")
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
                          "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority),
                          "--cpu", str(cpu_daemon)],
