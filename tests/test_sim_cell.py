@@ -190,6 +190,10 @@ def test_control_socket_status_and_sensor_silence(sim):
             assert key in status
         assert sorted(status["buses"]) == sorted(b.channel for b in cell.buses)
         assert all(len(b) == 6 for b in status["buses"].values())
+        end = time.monotonic() + 10.0  # the plant advances in real time (the module's cell may be new)
+        while status["t_plant_s"] <= 0.5 and time.monotonic() < end:
+            time.sleep(0.05)
+            status = ctl.call("status")
         assert status["t_plant_s"] > 0.5
         sensors = _sensors(cell)
         try:

@@ -49,6 +49,12 @@ def format_status(s: dict, stats: dict | None = None) -> str:
              f"seam {s['seam_progress_pct']:5.1f} %   overruns {s['overruns']}"]
     if s["fault"]:
         lines.append(f"fault: {s['fault']['message']} (source {s['fault']['source']}, cycle {s['fault']['cycle']})")
+    if s.get("approach_mode"):
+        lines.append(f"approach: {s['approach_mode']}")
+    if s.get("approach_error"):
+        lines.append(f"approach refused: {s['approach_error']}")
+    if s.get("telemetry_error"):
+        lines.append(f"telemetry: {s['telemetry_error']}")
     h, hd = s["h_int_n"], s["h_int_des_n"]
     lines.append(f"internal force  measured [{h[0]:7.2f} {h[1]:7.2f} {h[2]:7.2f}] N   "
                  f"desired [{hd[0]:6.2f} {hd[1]:6.2f} {hd[2]:6.2f}] N")
@@ -86,5 +92,6 @@ def run_watch(args) -> int:
 
 def run_simple(args) -> int:
     s = _call(args, args.cmd)
-    print(f"{args.cmd}: state {s['state']}")
+    extra = "   (planning the move: `weldctl status` shows when it starts)" if s.get("approach") == "planning" else ""
+    print(f"{args.cmd}: state {s['state']}{extra}")
     return 0
