@@ -251,3 +251,29 @@ def test_a_command_that_moved_while_planning_refuses_the_move(planned, service):
         time.sleep(0.001)
     assert d.state == "enabled" and d.move is None
     assert "the command moved while planning" in d.status()["approach_error"]
+
+
+class _SilentPlanner:
+    """A planner that takes requests and never answers (a hung child)."""
+
+    def request_held_move(self, *args):
+        return 7
+
+    def poll(self):
+        return []
+
+
+def test_a_planner_that_never_answers_times_out(planned):  # noqa: F811
+    from weldctl.runtime.daemon import PLANNER_TIMEOUT_CYCLES
+
+    d, cycle = held_rig(planned, _SilentPlanner())
+    q_hold = d.q_cmd.copy()
+    assert d.command("approach")["approach"] == "planning"
+    for _ in range(PLANNER_TIMEOUT_CYCLES):
+        cycle()
+    assert d.approach_pending is not None and d.approach_error is None  # still waiting at the limit
+    cycle()
+    cycle()
+    assert d.approach_pending is None and "did not answer within 5 s" in d.approach_error
+    assert d.state == "enabled" and d.fault is None
+    np.testing.assert_array_equal(d.q_cmd, q_hold)

@@ -60,6 +60,7 @@ ENABLE_TIMEOUT_CYCLES = 400
 _OP_ENABLED = int(DriveState.OPERATION_ENABLED)
 # A category 1 stop holds the last command this long (50 ms) so the servos settle before the drives go off.
 STOP_SETTLE_CYCLES = 10
+PLANNER_TIMEOUT_CYCLES = 1000  # 5 s at 5 ms: a held approach plans in ~10 ms; a late reply is then ignored
 SENT_RING = 8  # commands kept for the following-error monitor (more than any bus's feedback delay)
 
 
@@ -101,8 +102,8 @@ class Daemon:
         self.period_s = cell.scheduler.period_s
         self.ipc_max_ns = 0  # the slowest IPC slot between two cycles (run_forever), for `stats`
         self.ipc_max_cycle = -1
-        self.settle_n = round(cell.control.engage_settle_s / self.period_s)
-        self.settle_cycles = 0
+        self.engage_settle_n = round(cell.control.engage_settle_s / self.period_s)
+        self.engage_settle_cycles = 0  # cycles at the full press so far (engaging -> welding after engage_settle_n)
         n = 18
         self.q_fb = np.zeros(n)
         self.q_hold = np.zeros(n)
@@ -246,7 +247,7 @@ class Daemon:
                                                          self.jerk_max, self.period_s)
                 except WeldctlError as exc:  # the planner child is gone: its exit and stderr
                     raise WeldctlError(f"approach refused: {exc}") from None
-                self.approach_pending = (rid, self.state, q_start)
+                self.approach_pending = (rid, self.state, q_start, self.cycle)
                 return {"state": self.state, "approach": "planning", "approach_mode": "object (planning)"}
             try:
                 if self.approach_mode == "object":
@@ -277,7 +278,7 @@ class Daemon:
             self.cs = self.ctrl.new_state()
             self.cs.phase = ENGAGING
             self.state = "engaging"
-            self.settle_cycles = 0
+            self.engage_settle_cycles = 0
         elif cmd == "stop":
             self.approach_pending = None
             self.trip("operator", f"operator stop at cycle {self.cycle}")
@@ -533,8 +534,8 @@ class Daemon:
             if s == "engaging" and cs.ramp >= 1.0:
                 # At the full press for engage_settle_s before the torch starts, as in lockstep: the loops
                 # are still working off the ramp's lag, and the seam's first millimetres would carry it.
-                self.settle_cycles += 1
-                if self.settle_cycles > self.settle_n:
+                self.engage_settle_cycles += 1
+                if self.engage_settle_cycles > self.engage_settle_n:
                     self.state, cs.phase = "welding", WELDING
             elif s == "welding" and cs.k >= self.ctrl.n_samples - 1:
                 self.arc_on = False
@@ -568,9 +569,14 @@ class Daemon:
     def _poll_planner(self) -> None:
         """The planned approach's reply, if it has come: the move starts as an inline plan would have started
         it. Cancelled when the state changed meanwhile. One non-blocking pipe read a cycle while pending."""
-        rid, state, q_start = self.approach_pending
+        rid, state, q_start, cycle0 = self.approach_pending
         if self.state != state:
             self.approach_pending = None  # stopped, faulted or disabled: a late reply is ignored
+            return
+        if self.cycle - cycle0 > PLANNER_TIMEOUT_CYCLES:  # a hung planner must not leave it pending forever
+            self.approach_pending = None
+            self.approach_error = (f"approach refused: the planner did not answer within "
+                                   f"{PLANNER_TIMEOUT_CYCLES * self.period_s:g} s")
             return
         for reply in self.planner.poll():
             if reply.get("id") != rid:
