@@ -19,8 +19,12 @@ import math
 import numpy as np
 from numba import njit
 
+from weldctl.control.kernels import exp3 as _control_exp3
+
 # IEEE semantics for a division by zero (inf / nan, as numpy), not Python's ZeroDivisionError; no fastmath.
 _jit = njit(cache=True, error_model="numpy")
+# The same Rodrigues formula as the controller's (series below 1e-4 rad): one implementation for both.
+exp3 = _control_exp3
 
 # Offsets into the evaluated-state vector `ev` (see evaluate). Pairs (2, 3) are per pipe / per wrist.
 EV_R = 0  # (2, 3) grasp point - COM, world
@@ -83,28 +87,6 @@ def log3(R, out, o):
     if a[i] * vv[i] < 0.0:
         a = -a
     out[o], out[o + 1], out[o + 2] = th * a[0], th * a[1], th * a[2]
-
-
-@_jit
-def exp3(v0, v1, v2, out):
-    """out (3, 3) = the rotation exp(S(v)) (Rodrigues), with series for the coefficients at small angles."""
-    th2 = v0 * v0 + v1 * v1 + v2 * v2
-    th = math.sqrt(th2)
-    if th > 1e-4:
-        a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
-    else:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    out[0, 0] = 1.0 - b * (v1 * v1 + v2 * v2)
-    out[1, 1] = 1.0 - b * (v0 * v0 + v2 * v2)
-    out[2, 2] = 1.0 - b * (v0 * v0 + v1 * v1)
-    out[0, 1] = -a * v2 + b * v0 * v1
-    out[1, 0] = a * v2 + b * v0 * v1
-    out[0, 2] = a * v1 + b * v0 * v2
-    out[2, 0] = -a * v1 + b * v0 * v2
-    out[1, 2] = -a * v0 + b * v1 * v2
-    out[2, 1] = a * v0 + b * v1 * v2
 
 
 @_jit
