@@ -166,9 +166,11 @@ class SimCell:
 
     def __init__(self, scenario: Scenario, robots, q0_rad: np.ndarray, *, control_path: str | Path | None = None,
                  disturbance_at_s: float | None = None, clock: Callable[[], float] = time.monotonic,
-                 tick_s: float = TICK_S):
+                 tick_s: float = TICK_S, watchdog_floor_ms: float = 0.0):
         """Build the plant at q0_rad (18,) and the emulators (nothing bound yet). Not RT-safe.
 
+        watchdog_floor_ms: the drives' SYNC and heartbeat watchdogs wait at least this long (0: the defaults
+        above); `weldctl demo` raises it so a stall of the host shows as overruns rather than a quick stop.
         robots: the kinematic models (Planner(cell).kin.models); disturbance_at_s: the scenario's disturbance
         timeline starts this long after `open()` (None: no disturbance)."""
         cell: Cell = scenario.cell
@@ -208,7 +210,8 @@ class SimCell:
                     servo_bandwidth_hz=0.0, damping=1.0,  # the plant is the servo (module docstring)
                     following_error_window_counts=min(0xFFFFFFFE, round(d.following_error_max_rad * abs(cpr))),
                     initial_pos_counts=round(pos), seed=spec.seed * 1000 + j,
-                    sync_timeout_factor=SIM_SYNC_TIMEOUT_FACTOR, heartbeat_consumer_min_ms=SIM_HEARTBEAT_MIN_MS)
+                    sync_timeout_factor=SIM_SYNC_TIMEOUT_FACTOR, sync_timeout_min_ms=float(watchdog_floor_ms),
+                    heartbeat_consumer_min_ms=max(SIM_HEARTBEAT_MIN_MS, round(watchdog_floor_ms)))
                 drive = CiA402Drive(nid, cfg)
                 drive.pos_counts = pos
                 drive_bus.drives[nid] = drive

@@ -88,6 +88,7 @@ class DriveConfig:
     boot_time_s: float = 0.0  # NOT READY TO SWITCH ON -> SWITCH ON DISABLED after power-on
     sync_timeout_factor: float = 3.0  # SYNC loss after this many 0x1006 periods without SYNC
     heartbeat_consumer_min_ms: int = 0  # the consumer time is at least this (0: exactly as 0x1016 says)
+    sync_timeout_min_ms: float = 0.0  # the SYNC-loss time is at least this (0: sync_timeout_factor alone)
     ramp_substep_s: float = 0.001  # integration substep while a stop ramp runs
     seed: int = 0
     vendor_id: int = 0x00000A11
@@ -582,7 +583,8 @@ class CiA402Drive:
             self._abort_connection(now)
         period_us = self._e_cycle_us.value
         if self._sync_seen and period_us and self.nmt_state == NMT_OPERATIONAL \
-                and now - self._last_sync_t > self.config.sync_timeout_factor * period_us * 1e-6:
+                and now - self._last_sync_t > max(self.config.sync_timeout_factor * period_us * 1e-6,
+                                                  self.config.sync_timeout_min_ms * 1e-3):
             self._sync_seen = False
             self._emcy(EMCY_COMM_GENERIC, 0x11, b"SYNC", now)
             self._abort_connection(now)

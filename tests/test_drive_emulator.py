@@ -268,6 +268,20 @@ def test_heartbeat_consumer_floor_of_the_simulated_cell():
     assert r.emcy_codes()[-1] == 0x8130
 
 
+def test_watchdog_floor_for_demos_on_shared_machines():
+    """With both floors at 100 ms a master gone silent is noticed after 100 ms, not after 15 / 30 ms."""
+    r = _watchdog_rig(heartbeat_consumer_min_ms=100, sync_timeout_min_ms=100.0)
+    t_loss = r.t
+    while r.d.state is S.OPERATION_ENABLED and r.t - t_loss < 0.5:
+        r.step(0.001)
+    assert r.d.state in (S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED)
+    # The rig's last heartbeat went 10 ms before its last SYNC: the heartbeat floor trips first, at 90 ms.
+    assert 0.090 <= r.t - t_loss <= 0.0915
+    assert r.emcy_codes()[-1] == 0x8130
+    r.step(0.02)
+    assert r.emcy_codes()[-1] == 0x8100  # then the SYNC floor, at 100 ms
+
+
 def test_injections_frozen_tpdo_emcy_and_frame_loss():
     r = enabled_rig()
     r.d.freeze_tpdo("silent")

@@ -18,6 +18,11 @@ STATE_TIMEOUT_S = 120.0
 # it: it stands for hardware, which does not stall for the 30-40 ms its drives' watchdogs take for a lost master
 # (it did, time-shared, while other work loaded both cores). The kernel's RT throttling keeps 5 % for others.
 DEMO_FIFO_PRIORITY = 50
+# The demo's emulated drives wait this long for SYNC and heartbeat (sim-cell's default 40 / 45 ms): on a shared
+# VM the daemon, SCHED_FIFO alone on its CPU, has stood still for 50-165 ms, and the default watchdogs then
+# quick-stop the cell. The stall still shows, in `overruns` and `lateness_us_max`; the fault tests
+# (tests/test_e2e_faults.py) and docs/SAFETY.md use the defaults.
+DEMO_WATCHDOG_FLOOR_MS = 250
 SIM_CELL_NICE = -10  # the simulated cell's CPU is shared with the demo itself and the daemon's helper processes
 
 
@@ -154,7 +159,7 @@ def run(args) -> int:
         # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
-                        "--released", "--fifo-priority", "0",
+                        "--released", "--fifo-priority", "0", "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS),
                         "--cpu", str(cpu_cell)],
                        work / "sim-cell.log", "sim-cell ready")
         try:  # SCHED_OTHER, so at least ahead of the other time-shared processes on its CPU (needs privilege)
@@ -258,6 +263,7 @@ def run(args) -> int:
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
             # How far apart the three buses' SYNCs reached the emulated drives (the robots' relative timing).
             "sync_spread_us": sim_status["sync_spread_us"],
+            "drive_watchdog_floor_ms": DEMO_WATCHDOG_FLOOR_MS,
             # The simulated cell's own loop: late ticks taken in one chunk, dropped backlogs, wall - plant time.
             "sim_cell": {k: sim_status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s",
                                                     "tick_work_max_s", "tick_work_mean_s", "cpu_fraction")},

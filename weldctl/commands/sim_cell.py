@@ -33,6 +33,10 @@ def register(subparsers) -> None:
     parser.add_argument("--cpu", type=int, default=-1, metavar="N",
                         help="pin the simulated cell to CPU N (-1 = no pinning); `weldctl demo` keeps it off the "
                              "daemon's CPU")
+    parser.add_argument("--watchdog-floor-ms", type=float, default=0.0, metavar="MS",
+                        help="the emulated drives' SYNC and heartbeat watchdogs wait at least MS (default: 40 ms "
+                             "SYNC, 45 ms heartbeat; real drives 15-30 ms); for demos on shared machines whose "
+                             "stalls would otherwise quick-stop the cell")
     parser.add_argument("--released", action="store_true",
                         help="start with both grippers open, the pipes in their fixture (F/T calibration); the "
                              "control commands `grasp` and `release` switch later")
@@ -71,8 +75,11 @@ def run(args) -> int:
         return 2
     try:
         scenario = load_scenario(args.scenario, args.config)
+        if not 0.0 <= args.watchdog_floor_ms <= 10_000.0:
+            print(f"sim-cell: --watchdog-floor-ms = {args.watchdog_floor_ms} must be in [0, 10000]", file=sys.stderr)
+            return 2
         cell = build_sim_cell(scenario, args.plan, control_path=args.control,
-                              disturbance_at_s=args.disturbance_at)
+                              disturbance_at_s=args.disturbance_at, watchdog_floor_ms=args.watchdog_floor_ms)
         if getattr(args, "released", False):
             cell.plant.set_grasped(False)
         if not 0 <= args.fifo_priority <= 99:
