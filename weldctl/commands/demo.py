@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -125,7 +126,11 @@ def run(args) -> int:
     from weldctl.scenario import load_scenario
     from weldctl.sim.cell import cell_toml_with_ports, free_ports
 
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="weldctl-demo-"))
+    # The run's files (telemetry ~12 MB, the truth ring, the plan) go to tmpfs where there is one: on the dev VM,
+    # with them on the virtual disk the daemon stood still for 30-165 ms in about half the runs, on /dev/shm its
+    # longest wake-up was 8-10 ms (4 runs each way; consistent with writeback stalling the VM's CPUs, not proven).
+    shm = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="weldctl-demo-", dir=shm))
     work.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: None) if args.json else (lambda *a: print(*a, file=sys.stderr, flush=True))
     can_port, = free_ports(1)
@@ -296,6 +301,11 @@ def run(args) -> int:
         rc_d, rc_c = _stop(daemon), _stop(cellp)
         summary["exit_codes"] = {"daemon": rc_d, "sim_cell": rc_c}
     summary["completed"] = completed
+    if completed and not args.keep:  # a temporary directory, in RAM on tmpfs: kept only for a post-mortem
+        shutil.rmtree(work, ignore_errors=True)
+        summary["work_dir"] = None
+    else:
+        summary["work_dir"] = str(work)
     if args.json:
         print(json.dumps(summary))
     elif completed:
