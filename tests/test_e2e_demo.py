@@ -5,16 +5,32 @@ Marked slow (about a minute, and two busy processes on a shared 2-core machine):
 """
 
 import json
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
 from weldctl.runtime.telemetry import read_telemetry
 
 
+@pytest.fixture
+def work_dir(tmp_path):
+    """Where `weldctl demo` would put its files by itself: tmpfs where there is one (see weldctl/commands/demo.py)."""
+    if not (os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK)):
+        yield tmp_path
+        return
+    d = Path(tempfile.mkdtemp(prefix="weldctl-e2e-demo-", dir="/dev/shm"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
 @pytest.mark.slow
-def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(tmp_path):
+def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(work_dir):
+    tmp_path = work_dir
     res = subprocess.run([sys.executable, "-m", "weldctl.cli", "demo", "--json", "--keep", str(tmp_path)],
                          capture_output=True, text=True, timeout=600)
     s = json.loads(res.stdout.strip().splitlines()[-1])
