@@ -413,7 +413,6 @@ class CanopenServoGroup(Cia402Group):
         self._sync_msg = None
         self._hb_msg = None
         self._batch: tuple = ()
-        self._batch_hb: tuple = ()
         self._tx: bytes | None = None  # the cycle's RPDOs + SYNC as socket text (socketcand), see _encode
         self._hb_tx = b""
 
@@ -545,9 +544,8 @@ class CanopenServoGroup(Cia402Group):
         self._sync_msg = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
         self._hb_msg = can.Message(arbitration_id=0x700 + self.master_node_id, data=bytes([0x05]),
                                    is_extended_id=False)
-        # The same Message objects (their data is staged in place), as tuples for SocketcandBatchBus.send_batch.
+        # The same Message objects (their data is staged in place): what _encode turns into the cycle's text.
         self._batch = (*self._rpdo_msgs, self._sync_msg)
-        self._batch_hb = (*self._batch, self._hb_msg)
         encode = getattr(self._bus, "encode_batch", None)
         self._hb_tx = encode((self._hb_msg,)) if encode is not None else b""
         self._tx = None

@@ -62,7 +62,8 @@ TICK_S = 0.001  # plant chunk and loop rate (1 kHz)
 MAX_CHUNK_TICKS = 5  # a late wake-up steps at most this many ticks at once (one 5 ms controller cycle)
 # SYNC-loss watchdog of the emulated drives, in interpolation periods: 8 x 5 ms = 40 ms. Two processes
 # sharing two cores with other work stall now and then for 15-20 ms; a real drive on a real bus would use
-# 3. A dead master is still caught by the heartbeat consumer (30 ms) within the 50 ms the issue asks for.
+# 3. A dead master is caught by this watchdog (40 ms; the heartbeat consumer waits 45 ms, below) within the
+# 50 ms the issue asks for.
 SIM_SYNC_TIMEOUT_FACTOR = 8.0
 # The drives' heartbeat consumer waits at least this long (the master configures 3 x 10 ms = 30 ms): the same
 # allowance as the SYNC watchdog's, for the same stalls (a 26 ms one between two 10 ms heartbeats has tripped

@@ -79,6 +79,29 @@ class Child:
         self.stdin_fd, self.stdout_fd, self.stderr_fd = in_w, out_r, err_r
         for fd in (in_w, out_r, err_r):
             os.set_blocking(fd, False)
+        self._queued = bytearray()  # request bytes the pipe has not taken yet (queue / flush)
+
+    def queue(self, *parts) -> None:
+        """Append whole requests (bytes-like parts) to the outgoing queue; `flush` moves them on."""
+        for part in parts:
+            self._queued += part
+
+    @property
+    def queued_bytes(self) -> int:
+        return len(self._queued)
+
+    def flush(self) -> None:
+        """Write what the request pipe takes now of the queue. Never blocks; OSError (EPIPE) once the child
+        is gone, after which the queue is dropped."""
+        if not self._queued:
+            return
+        try:
+            k = self.write(self._queued)
+        except OSError:
+            self._queued.clear()
+            raise
+        if k:
+            del self._queued[:k]
 
     def write(self, data) -> int:
         """Write what the request pipe takes now (0 when full); raises OSError (EPIPE) if the child is gone."""

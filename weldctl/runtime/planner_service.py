@@ -39,7 +39,6 @@ class PlannerService:
         self.child = Child("weldctl.runtime.planner_service",
                            ["--config", os.fspath(config_path), "--avoid-cpu", str(int(avoid_cpu))], "planner")
         self._reader = FrameReader()
-        self._out = b""  # the part of the request frames the pipe has not taken yet
         self._next_id = 1
         self.outstanding: set[int] = set()  # ids sent and not yet answered
         self.ready = False  # the child has loaded the cell and built the kinematics
@@ -56,7 +55,7 @@ class PlannerService:
         req = {"id": rid, "kind": "held_move", "period_s": float(period_s)}
         for key, v in zip(_VECTORS, (q_start, q_goal, vel_max, acc_max, jerk_max), strict=True):
             req[key] = np.asarray(v, dtype=float).tolist()
-        self._out += frame(msgpack.packb(req))
+        self.child.queue(frame(msgpack.packb(req)))
         self.outstanding.add(rid)
         self._flush()
         return rid
@@ -86,17 +85,13 @@ class PlannerService:
         return out
 
     def _flush(self) -> None:
-        if not self._out or self.error is not None:
+        if self.error is not None:
             return
         try:
-            n = self.child.write(self._out)
+            self.child.flush()
         except OSError as exc:  # EPIPE: the child is gone; poll reports why
-            self._out = b""
             self.child.poll_exit()
             self._gone(self.child.error() or f"planner: request pipe closed ({exc})")
-            return
-        if n:
-            self._out = self._out[n:]
 
     def _decode(self, payload: bytes) -> dict | None:
         try:

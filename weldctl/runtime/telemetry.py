@@ -163,7 +163,6 @@ class TelemetryService:
                            "telemetry service")
         with contextlib.suppress(OSError):
             fcntl.fcntl(self.child.stdin_fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-        self._queue = bytearray()
         self._queue_max = int(queue_bytes)
         self._replies = FrameReader()
         self._events: dict[int, list[dict]] = {}
@@ -178,24 +177,20 @@ class TelemetryService:
     def send(self, kind: int, fid: int, data=b"") -> bool:
         """Queue one request frame whole; False (nothing queued) when the queue has no room. Real-time safe."""
         n = len(data)
-        if self.error is not None or len(self._queue) + _SERVICE_HDR.size + n > self._queue_max:
+        if self.error is not None or self.child.queued_bytes + _SERVICE_HDR.size + n > self._queue_max:
             return False
-        self._queue += _SERVICE_HDR.pack(5 + n, kind, fid)
-        self._queue += data
+        self.child.queue(_SERVICE_HDR.pack(5 + n, kind, fid), data)
         return True
 
     def pump(self) -> None:
         """Move what the pipe takes now; collect replies; notice a dead child. Never blocks."""
         if self.error is not None:
             return
-        if self._queue:
-            try:
-                k = self.child.write(self._queue)
-            except OSError as exc:
-                self._fail(f"telemetry service: {exc}")
-                return
-            if k:
-                del self._queue[:k]
+        try:
+            self.child.flush()
+        except OSError as exc:
+            self._fail(f"telemetry service: {exc}")
+            return
         data = self.child.read()
         if data:
             try:
@@ -209,7 +204,6 @@ class TelemetryService:
 
     def _fail(self, message: str) -> None:
         self.error = message
-        self._queue.clear()
 
     def events(self, fid: int) -> list[dict]:
         """The replies about file `fid` since the last call (each {"fid", "event", "message"})."""
@@ -218,9 +212,9 @@ class TelemetryService:
     def close(self, timeout_s: float = 10.0) -> None:
         """Write out the queue (waiting up to timeout_s), EOF, wait for the child. Blocks; shutdown only."""
         deadline = time.monotonic() + timeout_s
-        while self._queue and self.error is None and time.monotonic() < deadline:
+        while self.child.queued_bytes and self.error is None and time.monotonic() < deadline:
             self.pump()
-            if self._queue:
+            if self.child.queued_bytes:
                 select.select([], [self.child.stdin_fd], [], max(0.0, deadline - time.monotonic()))
         self.child.close(max(0.1, deadline - time.monotonic()))
 
