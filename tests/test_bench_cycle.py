@@ -65,6 +65,24 @@ def test_bench_cycle_json_has_the_issue_keys_and_ordered_non_negative_figures(ca
     assert gc.isenabled() == gc_was_enabled and gc.get_freeze_count() == 0
 
 
+def test_bench_cycle_runs_both_parts_under_the_placement_asked_for_and_puts_it_back(capsys):
+    import os
+
+    cpu = max(os.sched_getaffinity(0))
+    rt_before = realtime_state()
+    assert main(["bench", "cycle", "--json", "--cycles", "5", "--latency-seconds", "0.02", "--cpu", str(cpu),
+                 "--fifo-priority", "0"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["realtime"]["cpus"] == [cpu] and r["latency"]["realtime"]["cpus"] == [cpu]
+    assert r["realtime"]["policy"] == "SCHED_OTHER"
+    assert realtime_state()["cpus"] == rt_before["cpus"]
+
+
+def test_bench_cycle_refuses_a_cpu_it_may_not_use(capsys):
+    assert main(["bench", "cycle", "--cycles", "5", "--latency-seconds", "0", "--cpu", "1000"]) == 1
+    assert "--cpu = 1000" in capsys.readouterr().err
+
+
 def test_bench_cycle_refuses_a_cycle_count_below_one(capsys):
     assert main(["bench", "cycle", "--cycles", "0", "--latency-seconds", "0"]) == 1
     assert "--cycles = 0" in capsys.readouterr().err

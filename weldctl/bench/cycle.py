@@ -149,8 +149,14 @@ def machine_info() -> dict:
             "loadavg": list(os.getloadavg()), "shared": True}
 
 
-def run_bench(cycles: int, latency_seconds: float, scenario: str = "paper") -> dict:
-    """Both parts; one plain dict with the JSON keys of issue 6 item 9 plus details."""
+def run_bench(cycles: int, latency_seconds: float, scenario: str = "paper", fifo_priority: int | None = None,
+              cpu: int | None = None) -> dict:
+    """Both parts; one plain dict with the JSON keys of issue 6 item 9 plus details.
+
+    fifo_priority / cpu (None: the cell's `scheduler` table) override the cell's real-time settings, e.g. to
+    measure as `weldctl demo` runs the daemon (SCHED_FIFO 50 on the last CPU); both parts run under them."""
+    import dataclasses
+
     from weldctl.bench.latency import latency_test
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.scheduler import apply_realtime_config, realtime_state, restore_realtime
@@ -159,14 +165,21 @@ def run_bench(cycles: int, latency_seconds: float, scenario: str = "paper") -> d
     rig = LockstepRig(scenario)
     rig.bring_to_welding()
     setup_s = time.monotonic() - t_setup
-    result = time_cycles(rig, cycles)
+    sched_cfg = rig.cell.scheduler
+    overrides = {k: v for k, v in (("fifo_priority", fifo_priority), ("cpu", cpu)) if v is not None}
+    sched_cfg = dataclasses.replace(sched_cfg, **overrides)
+    saved = realtime_state()
+    # The cell's own settings (or the overrides), as the daemon applies them, for both parts; put back afterwards
+    # since this may be a longer-lived process (the tests call `main()` in-process, and must not go on under
+    # SCHED_FIFO).
+    warnings = apply_realtime_config(sched_cfg)
+    try:
+        result = time_cycles(rig, cycles)
+    except BaseException:
+        restore_realtime(saved)
+        raise
     result["cycles_requested"] = cycles
     result["setup_s"] = setup_s
-    sched_cfg = rig.cell.scheduler
-    saved = realtime_state()
-    # The cell's own settings, as the daemon applies them; put back afterwards since this may be a longer-lived
-    # process (the tests call `main()` in-process, and must not go on under SCHED_FIFO).
-    warnings = apply_realtime_config(sched_cfg)
     result["realtime"] = realtime_state()
     if latency_seconds > 0:
         clock = MonotonicClock()
@@ -195,6 +208,11 @@ def register(subparsers) -> None:
     parser.add_argument("--latency-seconds", type=float, default=10.0,
                         help="scheduler latency test length (default 10; 0 skips it)")
     parser.add_argument("--scenario", default="paper", help="scenario to weld (default: %(default)s)")
+    parser.add_argument("--fifo-priority", type=int, default=None, metavar="N",
+                        help="SCHED_FIFO priority for both parts (default: the cell's scheduler.fifo_priority; "
+                             "the demo runs the daemon at 50)")
+    parser.add_argument("--cpu", type=int, default=None, metavar="N",
+                        help="pin both parts to this CPU (default: the cell's scheduler.cpu)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -208,7 +226,11 @@ def run(args) -> int:
         raise WeldctlError(f"--cycles = {args.cycles} must be at least 1")
     if args.latency_seconds < 0:
         raise WeldctlError(f"--latency-seconds = {args.latency_seconds} must not be negative")
-    r = run_bench(args.cycles, args.latency_seconds, args.scenario)
+    if args.fifo_priority is not None and not 0 <= args.fifo_priority <= 99:
+        raise WeldctlError(f"--fifo-priority = {args.fifo_priority} must be in 0..99")
+    if args.cpu is not None and args.cpu not in os.sched_getaffinity(0) and args.cpu != -1:
+        raise WeldctlError(f"--cpu = {args.cpu} is not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
+    r = run_bench(args.cycles, args.latency_seconds, args.scenario, fifo_priority=args.fifo_priority, cpu=args.cpu)
     if args.json:
         print(json.dumps(r))
         return 0

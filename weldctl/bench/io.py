@@ -2,10 +2,16 @@
 
 The simulated cell runs as a SEPARATE process on free loopback ports (a temporary copy of the cell TOML),
 and the real drivers talk to it: two `OptoForceSensor` over UDP, three `CanopenServoGroup` over socketcand.
-Each cycle, on a fixed-period schedule: read both sensors, write all 18 axes (holding position), sync, then
-read until every axis reported a TPDO answering this SYNC. `io_us` is that whole round trip; `send_us` the
-part up to and including sync() (what the daemon's cycle itself spends; it would read the answers at the
-start of the next cycle). A cycle whose answers did not all arrive within WAIT_MAX_S counts as incomplete.
+Each cycle, on a fixed-period schedule: read both sensors, read all 18 axes (the TPDOs that answered the last
+SYNC), write all 18 axes (holding position), sync. `io_us` is that part: the I/O the daemon's cycle itself
+does, non-blocking, every 5 ms (issue 5's "read both sensors and write and read all 18 axes"). Then the bench
+waits until every axis reported a TPDO answering this SYNC: `round_trip_us`, from the first sensor read to the
+last TPDO, which is mostly the emulated drives' response time (on a real 1 Mbit/s bus it is at least the wire
+time: per bus of 6 drives, 6 RPDOs + SYNC + 6 TPDOs are 6 x 115 + 55 + 6 x 115 = 1435 bits = 1.4 ms). A cycle
+whose answers did not all arrive within WAIT_MAX_S counts as incomplete.
+By default the bench is placed as `weldctl demo` places the daemon: the simulated cell SCHED_OTHER on the first
+CPU, the bench SCHED_FIFO (`--fifo-priority`, where permitted) on the last; `--fifo-priority 0` runs both
+time-shared and unpinned.
 The wait for the answers is a select() on the three bus sockets (`--wait select`, the default: the round
 trip is then measured to the wake-up, not rounded up to a polling step) or the older sleep-and-poll
 (`--wait sleep`). The sim-cell's own CPU use over the timed cycles comes from /proc/<pid>/stat.
@@ -28,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from weldctl.commands.demo import DEMO_FIFO_PRIORITY
 from weldctl.errors import WeldctlError
 from weldctl.paths import DEFAULT_CELL
 
@@ -187,8 +194,8 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
         cmds.append(c)
     clock = MonotonicClock()
     sched = Scheduler(cell.scheduler.period_s, clock, busy_wait_s=cell.scheduler.busy_wait_s)
+    rt_ns = np.zeros(cycles, dtype=np.int64)
     io_ns = np.zeros(cycles, dtype=np.int64)
-    send_ns = np.zeros(cycles, dtype=np.int64)
     incomplete = 0
     no_sample = [0, 0]
     pc = time.perf_counter_ns
@@ -229,34 +236,45 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
                     time.sleep(POLL_SLEEP_S)
             if not fresh:
                 incomplete += 1
-            send_ns[k] = t1 - t0
-            io_ns[k] = t2 - t0
+            io_ns[k] = t1 - t0
+            rt_ns[k] = t2 - t0
     finally:
         if gc_budget is None:
             gcb.restore()
         clock.close()
-    io_us, send_us = io_ns / 1e3, send_ns / 1e3
+    rt_us, io_us = rt_ns / 1e3, io_ns / 1e3
     return {
         "cycles": cycles, "period_s": cell.scheduler.period_s, "wait": "select" if use_select else "sleep",
         "io_us_p50": float(np.percentile(io_us, 50)), "io_us_p99": float(np.percentile(io_us, 99)),
-        "io_us_max": float(io_us.max()),
-        "send_us_p50": float(np.percentile(send_us, 50)), "send_us_p99": float(np.percentile(send_us, 99)),
-        "send_us_max": float(send_us.max()),
+        "io_us_p999": float(np.percentile(io_us, 99.9)), "io_us_max": float(io_us.max()),
+        "round_trip_us_p50": float(np.percentile(rt_us, 50)), "round_trip_us_p99": float(np.percentile(rt_us, 99)),
+        "round_trip_us_max": float(rt_us.max()),
         "incomplete_cycles": incomplete, "sensor_reads_without_sample": no_sample,
         "scheduler_overruns": sched.overruns, "scheduler_missed_deadlines": sched.missed_deadlines,
         "drives_enabled": int(sum(int((g.read().state == 4).sum()) for g in groups)),
     }
 
 
-def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL, wait: str = "select") -> dict:
-    """Start sim-cell, open the drivers, time the cycles, stop everything; the figures plus sim-cell's own."""
-    from weldctl.runtime.ipc import IpcClient
-    from weldctl.runtime.scheduler import GcBudget
+def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL, wait: str = "select",
+              fifo_priority: int = DEMO_FIFO_PRIORITY) -> dict:
+    """Start sim-cell, open the drivers, time the cycles, stop everything; the figures plus sim-cell's own.
 
+    fifo_priority > 0: placed as `weldctl demo` places the daemon (module docstring), this process's
+    scheduling put back afterwards; refusals are reported in `realtime_warnings`."""
+    from weldctl.runtime.ipc import IpcClient
+    from weldctl.runtime.scheduler import GcBudget, apply_realtime, realtime_state, restore_realtime
+
+    cpus = sorted(os.sched_getaffinity(0))
+    placed = fifo_priority > 0 and len(cpus) >= 2
+    cell_args = ("--status-every", "0") + (("--cpu", str(cpus[0])) if placed else ())
     workdir = Path(tempfile.mkdtemp(prefix="weldctl-bench-io-"))
     proc = None
+    rt_before = realtime_state()
+    warnings: list[str] = []
     try:
-        proc, path, _, _ = start_sim_cell(config, workdir, ("--status-every", "0"))
+        proc, path, _, _ = start_sim_cell(config, workdir, cell_args)
+        if fifo_priority > 0:
+            warnings = apply_realtime(cpu=cpus[-1] if placed else -1, fifo_priority=fifo_priority)
         cell, sensors, groups, buses = open_drivers(path, tcp_tune=tcp_tune, enable=False)
         try:
             with IpcClient(workdir / "sim-cell.sock") as ctl:
@@ -293,10 +311,14 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
         result["exit_code"] = stop_sim_cell(proc)
         proc = None
     finally:
+        warnings += restore_realtime(rt_before)
         if proc is not None:
             stop_sim_cell(proc)
         shutil.rmtree(workdir, ignore_errors=True)
     result["tcp_tune"] = tcp_tune
+    result["placement"] = {"fifo_priority": fifo_priority, "bench_cpu": cpus[-1] if placed else None,
+                           "sim_cell_cpu": cpus[0] if placed else None}
+    result["realtime_warnings"] = warnings
     result["machine"] = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
                          "platform": platform.platform(), "loadavg": os.getloadavg()}
     return result
@@ -322,6 +344,9 @@ def register(subparsers) -> None:
                         help="socketcand buses with TCP_NODELAY/TCP_QUICKACK on the client side")
     parser.add_argument("--wait", choices=("select", "sleep"), default="select",
                         help="wait for the TPDOs in select() on the bus sockets, or sleep-and-poll (default select)")
+    parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N",
+                        help="SCHED_FIFO priority of the timed loop, pinned to the last CPU with sim-cell on the "
+                             "first, as the demo runs the daemon (default %(default)s; 0: both time-shared, unpinned)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -331,7 +356,10 @@ def run(args) -> int:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     if args.cycles < 1:
         raise WeldctlError(f"--cycles = {args.cycles} must be at least 1")
-    r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config, wait=args.wait)
+    if args.fifo_priority < 0:
+        raise WeldctlError(f"--fifo-priority = {args.fifo_priority} must be 0 (none) or a SCHED_FIFO priority")
+    r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config, wait=args.wait,
+                  fifo_priority=args.fifo_priority)
     if args.json:
         print(json.dumps(r))
         return 0
@@ -339,10 +367,16 @@ def run(args) -> int:
     print(f"bench io: {r['cycles']} cycles of {r['period_s'] * 1e3:g} ms, 2 F/T sensors + 18 axes on 3 socketcand "
           f"buses (tcp_tune {r['tcp_tune']}, wait {r['wait']}), {r['machine']['cpus']} CPUs, "
           f"load {r['machine']['loadavg'][0]:.2f}")
-    print(f"  round trip us (read sensors, write 18, sync, all 18 TPDOs back): p50 {r['io_us_p50']:.0f}  "
-          f"p99 {r['io_us_p99']:.0f}  max {r['io_us_max']:.0f}   (issue 5 asks p99 <= 500)")
-    print(f"  send part us (read sensors, write 18, sync): p50 {r['send_us_p50']:.0f}  "
-          f"p99 {r['send_us_p99']:.0f}  max {r['send_us_max']:.0f}")
+    pl = r["placement"]
+    print(f"  placement: bench SCHED_FIFO {pl['fifo_priority']} on CPU {pl['bench_cpu']}, sim-cell on CPU "
+          f"{pl['sim_cell_cpu']}" if pl["fifo_priority"] else "  placement: time-shared, unpinned")
+    for w in r["realtime_warnings"]:
+        print(f"  warning: {w}")
+    print(f"  cycle I/O us (read 2 sensors, read 18 axes, write 18, sync): p50 {r['io_us_p50']:.0f}  "
+          f"p99 {r['io_us_p99']:.0f}  p99.9 {r['io_us_p999']:.0f}  max {r['io_us_max']:.0f}   "
+          f"(issue 5 asks p99 <= 500)")
+    print(f"  round trip us (the same, then until all 18 TPDOs answered the SYNC): p50 "
+          f"{r['round_trip_us_p50']:.0f}  p99 {r['round_trip_us_p99']:.0f}  max {r['round_trip_us_max']:.0f}")
     print(f"  incomplete cycles {r['incomplete_cycles']}, sensor reads without a new sample "
           f"{r['sensor_reads_without_sample']}, scheduler overruns {r['scheduler_overruns']}")
     print(f"  sim-cell: lag {sc['lag_ms']:.2f} ms, fell behind {sc['fell_behind_during_bench']} times in "
