@@ -3,34 +3,32 @@
 Setup (`open`, `enable`, `fault_reset`) may block and uses the `canopen` library for NMT, SDO and PDO
 configuration. The cycle (`read`, `write`, `sync`, `quick_stop`) is real-time safe and thread-free:
 during the cycle no canopen Notifier thread runs (it is stopped at the end of `open`), frames are read
-non-blockingly with `bus.recv(timeout=0)` in `read()`, and RPDOs then one SYNC go out in `sync()` from
-weldctl's own timed loop. canopen's `sync.start()` / `rpdo.start()` periodic tasks are never used:
-they are unsynchronised threads (PROTOCOLS.md section 2).
+non-blockingly in `read()` (over socketcand by one compiled recv + parse, else `bus.recv(timeout=0)`), and
+RPDOs then one SYNC go out in `sync()` from weldctl's own timed loop. canopen's `sync.start()` /
+`rpdo.start()` periodic tasks are never used: they are unsynchronised threads (PROTOCOLS.md section 2).
 
 Over socketcand the group builds a `SocketcandBatchBus` (python-can's client plus a batched send and a
 bulk, select-free receive), so one cycle costs one `sendall` and, per read, one or two `recv` calls
-instead of one syscall per frame; the bytes on the wire are the same.
+instead of one syscall per frame; the bytes on the wire are the same. The cycle's receive (recv, parse,
+decode into the feedback) and its encoding run compiled (`weldctl.drivers.socketcand_kernels`); frame
+decoding has one implementation, `socketcand_kernels.apply_frame`, which `ingest` calls for other buses.
 """
 
 from __future__ import annotations
 
 import binascii
-import re
 import select
 import socket
 import struct
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, MutableMapping, Sequence
 
 import numpy as np
 
+from weldctl.drivers import socketcand_kernels as kern
 from weldctl.drivers.base import AxisCommand, AxisFeedback
-from weldctl.drivers.cia402 import (
-    CW_QUICK_STOP,
-    decode_state,
-    rad_to_counts,
-)
+from weldctl.drivers.cia402 import CW_QUICK_STOP
 from weldctl.drivers.cia402_group import Cia402Group
 from weldctl.errors import ConfigError, DriverError
 
@@ -40,14 +38,40 @@ FRAME_BITS_PER_BYTE = 10
 DEFAULT_LOAD_LIMIT = 0.6
 
 _RPDO_FMT = struct.Struct("<Hi")  # controlword, target position (lean CSP RPDO1, 6 bytes)
-_TPDO_FMT = struct.Struct("<Hi")  # statusword, position actual value (lean CSP TPDO1, 6 bytes)
-_AGE_MAX = np.iinfo(np.uint32).max
-_STATE_OF_STATUSWORD: dict[int, int] = {}  # decode_state() memo, shared by every group
 _HEX = tuple(f"{b:x}" for b in range(256))  # python-can writes each data byte as unpadded lower-case hex
-_RECV_CHUNK = 65536
-# One `< frame ID SECS.USECS HEXDATA >` element as socketcand (and weldctl.sim.socketcand) writes it.
-_FRAME_RE = re.compile(rb"< frame ([0-9A-Fa-f]{1,8}) ([0-9]+\.[0-9]+) ((?:[0-9A-Fa-f]{2})*) >")
-_MAX_ELEMENT_CHARS = 200  # as python-can's client: an unterminated `< ... >` longer than this is dropped
+_RECV_CHUNK = kern.RECV_CHUNK
+_STATE_LUT: np.ndarray | None = None  # decode_state() of every statusword, built once (socketcand_kernels)
+_EMPTY = np.frombuffer(b"", dtype=np.uint8)  # the payload passed with dlen -1 (unreadable data)
+
+
+class ArrayCounters(MutableMapping):
+    """A dict-like view of an int64 counter array (fixed keys), so compiled kernels count in the array and
+    Python reads `counters["rx_frames"]`, `dict(counters)`, or adds with `counters[k] += 1`."""
+
+    __slots__ = ("_keys", "_index", "array")
+
+    def __init__(self, keys: Sequence[str]):
+        self._keys = tuple(keys)
+        self._index = {k: i for i, k in enumerate(self._keys)}
+        self.array = np.zeros(len(self._keys), dtype=np.int64)
+
+    def __getitem__(self, key: str) -> int:
+        return int(self.array[self._index[key]])
+
+    def __setitem__(self, key: str, value: int) -> None:
+        self.array[self._index[key]] = value
+
+    def __delitem__(self, key: str) -> None:
+        raise TypeError("counters have fixed keys")
+
+    def __iter__(self):
+        return iter(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def __repr__(self) -> str:
+        return repr(dict(self))
 
 
 def socketcand_send_element(arbitration_id: int, data, is_extended: bool = False, dlc: int | None = None) -> str:
@@ -75,10 +99,14 @@ def _socketcand_bus_class():
           socketcand's `receive_command()` (socketcand.c) reads into a command buffer and, through its
           `more_elements` flag, hands out every complete `< .. >` in it before reading again, so several
           in one segment are fine; `weldctl.sim.socketcand` parses its buffer the same way.
-        - `recv_frames(max_frames)` returns raw `(arbitration_id, data, is_extended, is_error)` tuples
-          without building can.Message objects, and with a zero timeout reads with MSG_DONTWAIT instead
-          of a select() before each recv. `_recv_internal` uses the same buffer and parser, so
+        - `recv_frames(max_frames)` returns raw `(arbitration_id, data, is_extended, is_error, timestamp_s)`
+          tuples without building can.Message objects, and with a zero timeout reads with MSG_DONTWAIT
+          instead of a select() before each recv. `_recv_internal` uses the same buffer and parser, so
           `recv()` (canopen's Notifier during setup) and `recv_frames()` can be mixed.
+        - The receive buffer is one preallocated uint8 array parsed by `socketcand_kernels.scan_block` (the
+          same parser `CanopenServoGroup.read()` runs compiled on it in the cycle, `rx_cycle`): a partial
+          element left by one path is completed by the other. `cycle_rx()` hands that state to the group;
+          `drain_pending()` returns the frames this side parsed but did not hand out yet.
         - Elements that are not frames (`< ok >`, `< echo >`, `< error unknown command >`) are counted in
           `counters["malformed"]` and dropped; python-can's parser raised CanError on the last one.
 
@@ -96,12 +124,23 @@ def _socketcand_bus_class():
                     f"python-can {can.__version__}: socketcand client has no _SocketCanDaemonBus__socket")
             self._sock = sock
             self._quickack = bool(getattr(self, "_SocketCanDaemonBus__tcp_tune", False))
-            self._rxbuf = bytearray()
+            self._rxarr = np.zeros(kern.RX_BUF_BYTES, dtype=np.uint8)
+            self._rxview = memoryview(self._rxarr)
+            self._rx_state = np.zeros(kern.RX_STATE_SLOTS, dtype=np.int64)  # kept length, peer closed, full
+            # One record per element the buffer can hold; np.zeros maps pages lazily, a few are ever touched.
+            self._rec = np.zeros((kern.REC_ROWS, kern.REC_COLS), dtype=np.int64)
             self._rx: list[tuple[int, bytes, bool, bool, float]] = []
             self._rx_head = 0
-            self._chunk_full = False
-            self.counters = {"malformed": 0, "recv_calls": 0, "send_calls": 0}
-            self.peer_closed = False
+            self.counters = ArrayCounters(kern.BUS_COUNTER_KEYS)
+
+        @property
+        def peer_closed(self) -> bool:
+            """True once a read returned end of stream (the server went away)."""
+            return bool(self._rx_state[kern.RX_PEER_CLOSED])
+
+        @property
+        def _chunk_full(self) -> bool:
+            return bool(self._rx_state[kern.RX_CHUNK_FULL])
 
         # ---------------------------------------------------------------- send
         def send(self, msg, timeout=None):
@@ -119,91 +158,70 @@ def _socketcand_bus_class():
             return "".join([socketcand_send_element(m.arbitration_id, m.data, m.is_extended_id, m.dlc)
                             for m in msgs]).encode("ascii")
 
-        def send_encoded(self, data: bytes) -> None:
-            """One sendall of bytes from encode_batch (several batches may be joined). RT-safe."""
+        def send_encoded(self, data) -> None:
+            """One sendall of bytes from encode_batch or the group's encoded cycle (a bytes-like; several
+            batches may be joined). sendall writes all of it or raises, so the stream never holds a torn
+            element followed by something else. RT-safe."""
+            # No TCP_QUICKACK here (python-can's tcp_tune re-arms it after sends too): it governs the ACKs of
+            # data received, so re-arming it after each read (rx_cycle, _fill) is what keeps the peer's TPDOs from
+            # waiting on a delayed ACK; after a send it was one more syscall per bus per cycle (~3-10 us here).
             try:
                 self._sock.sendall(data)
-                if self._quickack:
-                    self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
             except OSError as e:
                 raise can.CanOperationError(f"socketcand send failed: {e}") from e
-            self.counters["send_calls"] += 1
+            self.counters.array[kern.BUS_SEND_CALLS] += 1
 
         # ---------------------------------------------------------------- receive
         def _fill(self, timeout) -> None:
-            """Read what the socket holds (waiting up to `timeout`; None = forever) and parse every complete
-            element into the frame list."""
+            """Read what the socket holds (waiting up to `timeout`; None = forever) into the buffer and
+            parse every complete element into the frame list."""
             sock = self._sock
+            state = self._rx_state
+            left = int(state[kern.RX_LEN])
+            view = self._rxview[left:left + _RECV_CHUNK]
             try:
                 if timeout is not None and timeout <= 0:
-                    chunk = sock.recv(_RECV_CHUNK, socket.MSG_DONTWAIT)
+                    got = sock.recv_into(view, _RECV_CHUNK, socket.MSG_DONTWAIT)
                 else:
                     ready, _, _ = select.select([sock], [], [], timeout)
                     if not ready:
-                        self._chunk_full = False
+                        state[kern.RX_CHUNK_FULL] = 0
                         return
-                    chunk = sock.recv(_RECV_CHUNK)
+                    got = sock.recv_into(view, _RECV_CHUNK)
             except (BlockingIOError, InterruptedError):
-                self._chunk_full = False
+                state[kern.RX_CHUNK_FULL] = 0
                 return
             except OSError as e:
-                self._chunk_full = False
+                state[kern.RX_CHUNK_FULL] = 0
                 raise can.CanOperationError(f"socketcand receive failed: {e}") from e
-            self.counters["recv_calls"] += 1
-            self._chunk_full = len(chunk) == _RECV_CHUNK
-            if not chunk:
-                self.peer_closed = True  # python-can returns "nothing" here too; the caller sees silence
+            self.counters.array[kern.BUS_RECV_CALLS] += 1
+            state[kern.RX_CHUNK_FULL] = got == _RECV_CHUNK
+            if not got:
+                state[kern.RX_PEER_CLOSED] = 1  # python-can returns "nothing" here too; the caller sees silence
                 return
             if self._quickack:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
-            buf = self._rxbuf
-            buf += chunk
-            end = buf.rfind(b">")
-            if end < 0:
-                start = buf.find(b"<")
-                if start < 0 or len(buf) - start > _MAX_ELEMENT_CHARS:
-                    self.counters["malformed"] += 1
-                    buf.clear()
-                elif start:
-                    del buf[:start]
-                return
-            block = bytes(buf[:end + 1])
-            del buf[:end + 1]  # what follows the last `>` is the start of the next element
-            # Fast path, one regex pass in C: every element of the block is a well-formed frame.
-            frames = _FRAME_RE.findall(block)
-            n = len(frames)
-            if n == block.count(b">") == block.count(b"<"):
-                self._rx.extend([(int(i, 16), binascii.unhexlify(h), len(i) != 3, False, float(t))
-                                 for i, t, h in frames])
-                return
-            pos = 0
-            while True:
-                start = block.find(b"<", pos)
-                if start < 0:
-                    break
-                stop = block.find(b">", start)
-                if start > pos:
-                    self.counters["malformed"] += 1  # junk between elements
-                self._parse(block[start + 1:stop])
-                pos = stop + 1
-            if pos < len(block):
-                self.counters["malformed"] += 1  # junk after the last element
+            n = left + got
+            keep_from, nrec = kern.scan_block(self._rxarr, n, self._rec, self.counters.array)
+            if nrec:
+                self._rx.extend(self._frames_of_records(nrec))
+            kern.compact(self._rxarr, state, keep_from, n)
 
-        def _parse(self, element: bytes) -> None:
-            tokens = element.split()
-            try:
-                kind = tokens[0]
-                if kind == b"frame" and len(tokens) in (3, 4):
-                    data = binascii.unhexlify(tokens[3]) if len(tokens) == 4 else b""
-                    self._rx.append((int(tokens[1], 16), data, len(tokens[1]) != 3, False, float(tokens[2])))
-                    return
-                if kind == b"error" and len(tokens) >= 3:
+        def _frames_of_records(self, nrec: int) -> list:
+            """The frame tuples of scan_block's records (ids, stamps and data read by Python from the buffer,
+            whose tokens the kernel already checked: int(ID, 16), float(SECS), unhexlify(HEX) succeed)."""
+            view = self._rxview
+            out = []
+            for kind, _, ext, id_off, id_len, ts_off, ts_len, data_off, hex_len in self._rec[:nrec].tolist():
+                ident = int(bytes(view[id_off:id_off + id_len]), 16)
+                stamp = float(bytes(view[ts_off:ts_off + ts_len]))
+                if kind == kern.KIND_ERROR:
                     # As python-can: socketcand's error frame carries no detail; one zero data byte.
-                    self._rx.append((int(tokens[1], 16) & 0x1FFFFFFF, b"\x00", True, True, float(tokens[2])))
-                    return
-            except (IndexError, ValueError, binascii.Error):
-                pass
-            self.counters["malformed"] += 1
+                    out.append((ident & 0x1FFFFFFF, b"\x00", True, True, stamp))
+                else:
+                    out.append((ident, binascii.unhexlify(view[data_off:data_off + hex_len]), bool(ext), False,
+                                stamp))
+            return out
 
         def recv_frames(self, max_frames: int, timeout: float = 0.0) -> list:
             """Up to `max_frames` received frames as `(arbitration_id, data, is_extended, is_error,
@@ -231,6 +249,29 @@ def _socketcand_bus_class():
                 self._fill(0.0 if filled else timeout)
                 filled = True
             return out
+
+        def drain_pending(self) -> list:
+            """The frames parsed but not handed out yet (recv() / recv_frames() read ahead), oldest first, and
+            none left queued; filters applied as recv_frames does. Never reads the socket. RT-safe."""
+            rx = self._rx
+            if self._rx_head >= len(rx):
+                return []
+            take = rx[self._rx_head:]
+            rx.clear()
+            self._rx_head = 0
+            if self._filters is not None:
+                take = [f for f in take if self._matches_filters(can.Message(
+                    arbitration_id=f[0], data=f[1], is_extended_id=f[2], is_error_frame=f[3]))]
+            return take
+
+        def cycle_rx(self):
+            """What `socketcand_kernels.rx_cycle` needs to read and parse this bus's socket itself: (fd,
+            tcp_quickack, buffer, rx_state, records, counter array). None with bus filters set (the compiled
+            path applies none)."""
+            if self._filters is not None:
+                return None
+            return (self._sock.fileno(), self._quickack, self._rxarr, self._rx_state, self._rec,
+                    self.counters.array)
 
         def fileno(self) -> int:
             """The TCP socket's descriptor, for a caller that select()s on several buses (python-can's
@@ -369,9 +410,8 @@ class CanopenServoGroup(Cia402Group):
             raise ConfigError(f"bus {self.channel}: counts_per_rad {self.counts_per_rad} must be non-zero")
         self.offset_counts = (np.zeros(n) if offset_counts is None
                               else np.asarray(offset_counts, dtype=np.float64).reshape(n))
-        self._cpr_list = self.counts_per_rad.tolist()
-        self._offset_list = self.offset_counts.tolist()
-        self._quick_stop_cws = [CW_QUICK_STOP] * n
+        self.counts_per_rad = np.ascontiguousarray(self.counts_per_rad)
+        self.offset_counts = np.ascontiguousarray(self.offset_counts, dtype=np.float64)
         self.axis_names = (tuple(axis_names) if axis_names is not None
                            else tuple(f"node{i}" for i in self.node_ids))
         self.period_s = float(period_s)
@@ -402,19 +442,39 @@ class CanopenServoGroup(Cia402Group):
         self._last_cw = np.zeros(n, dtype=np.uint16)
         self._hb_t = np.full(n, -np.inf)
         self._last_master_hb_t = -np.inf
-        self.counters = {"rx_frames": 0, "rx_malformed": 0, "rx_ignored": 0, "tx_errors": 0, "cycles": 0}
-        self._route: dict[int, tuple[int, int]] = {}
+        self.counters = ArrayCounters(kern.GROUP_COUNTER_KEYS)
+        self._cnt = self.counters.array
+        # Frame id -> kind * 256 + axis (socketcand_kernels.apply_frame); -1 = not ours.
+        self._route = np.full(kern.ROUTE_IDS, -1, dtype=np.int16)
         for i, nid in enumerate(self.node_ids):
-            self._route[0x180 + nid] = (0, i)  # TPDO1
-            self._route[0x080 + nid] = (1, i)  # EMCY
-            self._route[0x700 + nid] = (2, i)  # heartbeat
-            self._route[0x580 + nid] = (3, i)  # SDO response (setup only)
+            self._route[0x180 + nid] = kern.ROUTE_TPDO * 256 + i
+            self._route[0x080 + nid] = kern.ROUTE_EMCY * 256 + i
+            self._route[0x700 + nid] = kern.ROUTE_HEARTBEAT * 256 + i
+            self._route[0x580 + nid] = kern.ROUTE_SDO * 256 + i  # setup only
+        global _STATE_LUT
+        if _STATE_LUT is None:
+            _STATE_LUT = kern.state_lut()
+        fb = self.fb
+        # Everything apply_frame decodes into, in its argument order (ingest and the compiled read).
+        self._apply_args = (self._route, _STATE_LUT, self.offset_counts, self.counts_per_rad, fb.statusword,
+                            fb.state, fb.pos_fb_rad, fb.age_cycles, fb.fault, fb.last_emcy, fb.emcy_count,
+                            fb.nmt_state, self._hb_t, self._pos_counts)
+        self._rx_cycle_head = None  # SocketcandBatchBus.cycle_rx() state + scratch, set at the end of open()
+        self._rx_scratch = np.zeros(8, dtype=np.uint8)
+        self._opt_one = np.ones(1, dtype=np.int32)
+        # The next sync's RPDO contents (controlword, target counts) and, over socketcand, its text.
+        self._node_ids_arr = np.asarray(self.node_ids, dtype=np.int64)
+        self._tx_cw = np.zeros(n, dtype=np.uint16)
+        self._txbuf = np.zeros(kern.tx_buf_bytes(n), dtype=np.uint8)
+        self._txview = memoryview(self._txbuf)
+        self._tx_len = np.zeros(2, dtype=np.int64)  # RPDOs + SYNC, and with the master heartbeat after them
+        self._tx_scratch = np.zeros(8, dtype=np.uint8)
+        self._tx_text = False  # the bus takes encoded text (SocketcandBatchBus.send_encoded)
+        self._tx_dirty = True  # staged by _stage/quick_stop since the text was last encoded
         self._rpdo_msgs = []
         self._sync_msg = None
         self._hb_msg = None
-        self._batch: tuple = ()
-        self._tx: bytes | None = None  # the cycle's RPDOs + SYNC as socket text (socketcand), see _encode
-        self._hb_tx = b""
+        kern.warm()  # compile (or load cached) kernels now, never in the first cycle
 
     # ------------------------------------------------------------------ setup
     def _make_bus(self):
@@ -472,7 +532,17 @@ class CanopenServoGroup(Cia402Group):
             raise DriverError(f"bus {self.channel}: bus failed during setup: {e}") from e
         self._stop_notifier()
         self._opened = True
+        self._start_cycle_rx()
         self.read()
+
+    def _start_cycle_rx(self) -> None:
+        """From here read() reads a socketcand bus itself (compiled `rx_cycle`); called once the Notifier
+        thread is stopped. The handover loses nothing: the byte buffer is the bus's own (a partial element
+        the setup path left is completed), and read() first hands the frames the setup path parsed but
+        did not hand out (bus.drain_pending) to ingest, so they are applied before newer ones."""
+        cycle_rx = getattr(self._bus, "cycle_rx", None)
+        head = cycle_rx() if cycle_rx is not None else None
+        self._rx_cycle_head = None if head is None else (*head[:5], self._rx_scratch, self._opt_one, head[5])
 
     def _stop_notifier(self) -> None:
         if self._network is not None and self._network.notifier is not None:
@@ -544,11 +614,10 @@ class CanopenServoGroup(Cia402Group):
         self._sync_msg = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
         self._hb_msg = can.Message(arbitration_id=0x700 + self.master_node_id, data=bytes([0x05]),
                                    is_extended_id=False)
-        # The same Message objects (their data is staged in place): what _encode turns into the cycle's text.
-        self._batch = (*self._rpdo_msgs, self._sync_msg)
-        encode = getattr(self._bus, "encode_batch", None)
-        self._hb_tx = encode((self._hb_msg,)) if encode is not None else b""
-        self._tx = None
+        # Over socketcand the cycle's frames go out as text encoded by socketcand_kernels (python-can's
+        # format); other buses get these Messages, their data packed from the staged arrays at sync().
+        self._tx_text = getattr(self._bus, "send_encoded", None) is not None
+        self._tx_dirty = True
 
     # enable, enable_step, disable_step, fault_reset, stuck_description: drivers/cia402_group.py
     LABEL = "bus"
@@ -572,23 +641,28 @@ class CanopenServoGroup(Cia402Group):
     def read(self) -> AxisFeedback:
         """Ingest every frame waiting on the bus and return the (reused, in-place) feedback. RT-safe.
 
-        Non-blocking (`bus.recv(timeout=0)`, or one bulk `recv_frames` on a SocketcandBatchBus), bounded
-        to 64 frames per axis per call; malformed and foreign frames are counted and dropped.
+        Non-blocking. Over socketcand (after open) one compiled call reads the socket (MSG_DONTWAIT, a
+        second read only if the first filled a whole 64 KiB chunk), parses and decodes every frame
+        (`socketcand_kernels.rx_cycle`); other buses: `bus.recv(timeout=0)` and `ingest`, bounded to 64
+        frames per axis per call. Malformed and foreign frames are counted and dropped.
         """
         bus = self._bus
         if bus is None:
             return self.fb
-        now = self.clock()
-        budget = 64 * len(self.node_ids)
+        now = float(self.clock())  # one argument type for the compiled kernels, whatever the clock returns
+        head = self._rx_cycle_head
         try:
+            if head is not None:
+                if bus.pending():  # frames the setup path (recv()) parsed and did not hand out yet
+                    self._ingest_tuples(bus.drain_pending(), now)
+                status = kern.rx_cycle(*head, 2, now, *self._apply_args, self.fb.heartbeat_age_s, self._cnt)
+                if status:
+                    self._cnt[kern.RX_MALFORMED] += 1  # a failed read (errno), as a raised one before
+                return self.fb
+            budget = 64 * len(self.node_ids)
             recv_frames = getattr(bus, "recv_frames", None)
             if recv_frames is not None:
-                ingest, counters = self.ingest, self.counters
-                for arb, data, ext, err, _ in recv_frames(budget):
-                    if ext or err:
-                        counters["rx_ignored"] += 1
-                    else:
-                        ingest(arb, data, now)
+                self._ingest_tuples(recv_frames(budget), now)
                 budget = 0
             while budget:
                 msg = bus.recv(timeout=0.0)
@@ -596,86 +670,69 @@ class CanopenServoGroup(Cia402Group):
                     break
                 budget -= 1
                 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-                    self.counters["rx_ignored"] += 1
+                    self._cnt[kern.RX_IGNORED] += 1
                     continue
                 self.ingest(msg.arbitration_id, msg.data, now)
         except Exception:  # noqa: BLE001 - a transport failure must not escape the cycle; counted
-            self.counters["rx_malformed"] += 1
+            self._cnt[kern.RX_MALFORMED] += 1
         np.subtract(now, self._hb_t, out=self.fb.heartbeat_age_s)
         return self.fb
 
+    def _ingest_tuples(self, frames, now_s: float) -> None:
+        for arb, data, ext, err, _ in frames:
+            if ext or err:
+                self._cnt[kern.RX_IGNORED] += 1
+            else:
+                self.ingest(arb, data, now_s)
+
     def ingest(self, arbitration_id: int, data, now_s: float) -> None:
-        """Decode one received standard frame into the feedback. RT-safe; never raises."""
+        """Decode one received standard frame into the feedback (`socketcand_kernels.apply_frame`, the one
+        implementation the compiled read also runs). RT-safe; never raises."""
         try:
-            route = self._route.get(int(arbitration_id))
-            if route is None:
-                self.counters["rx_ignored"] += 1
-                return
-            payload = bytes(data)
+            arb = int(arbitration_id)
         except (TypeError, ValueError, OverflowError):
-            self.counters["rx_malformed"] += 1
+            self._cnt[kern.RX_MALFORMED] += 1
             return
-        kind, i = route
-        fb = self.fb
-        if kind == 0:
-            if len(payload) != _TPDO_FMT.size:
-                self.counters["rx_malformed"] += 1
-                return
-            sw, pos = _TPDO_FMT.unpack(payload)
-            state = _STATE_OF_STATUSWORD.get(sw)
-            if state is None:  # first sighting of this statusword: at most 65536 entries, a handful in use
-                state = _STATE_OF_STATUSWORD[sw] = int(decode_state(sw))
-            fb.statusword[i] = sw
-            fb.state[i] = state
-            fb.fault[i] = bool(sw & 0x08)
-            self._pos_counts[i] = pos
-            # Python floats, not numpy scalars: the same IEEE arithmetic at a fraction of the cost.
-            fb.pos_fb_rad[i] = (pos - self._offset_list[i]) / self._cpr_list[i]
-            fb.age_cycles[i] = 0
-        elif kind == 1:
-            if len(payload) != 8:
-                self.counters["rx_malformed"] += 1
-                return
-            fb.last_emcy[i] = payload[0] | payload[1] << 8
-            fb.emcy_count[i] += 1
-        elif kind == 2:
-            if len(payload) != 1:
-                self.counters["rx_malformed"] += 1
-                return
-            fb.nmt_state[i] = payload[0]
-            self._hb_t[i] = now_s
-        else:
-            self.counters["rx_ignored"] += 1
-            return
-        self.counters["rx_frames"] += 1
+        if not 0 <= arb < kern.ROUTE_IDS:
+            arb = -1  # not ours, whatever its size
+        try:
+            payload = np.frombuffer(bytes(data), dtype=np.uint8)
+            dlen = len(payload)
+        except (TypeError, ValueError, OverflowError):
+            payload, dlen = _EMPTY, -1  # unreadable: malformed if the id is ours, else ignored
+        kern.apply_frame(arb, payload, dlen, float(now_s), *self._apply_args, self._cnt)
 
     def write(self, cmd: AxisCommand) -> None:
         """Stage position targets (rad -> counts) and controlwords for the next sync(). RT-safe.
 
         Refused (DriverError) before enable(). After quick_stop() every controlword is forced to 0x02.
+        Counts as `cia402.rad_to_counts` (rounded half to even, clipped to int32); a NaN target raises
+        ValueError and stages nothing. Over socketcand the cycle's text is encoded here (compiled).
         """
         if not self._enabled:
             raise DriverError(f"bus {self.channel}: write refused, servo group not enabled")
-        rad_to_counts(cmd.pos_cmd_rad, self.counts_per_rad, self.offset_counts, out=self._cmd_counts)
-        # One tolist() per array instead of a numpy scalar per axis; _stage's packing and bookkeeping inline.
-        targets = self._cmd_counts.tolist()
-        cws = self._quick_stop_cws if self._quick_stop else cmd.controlword[:len(self._rpdo_msgs)].tolist()
-        pack = _RPDO_FMT.pack_into
-        for msg, cw, target in zip(self._rpdo_msgs, cws, targets, strict=False):
-            pack(msg.data, 0, cw & 0xFFFF, target)
-        self._last_cw[:] = cws
-        self._encode()
+        pos, cw = cmd.pos_cmd_rad, cmd.controlword
+        n = len(self.node_ids)
+        if pos.dtype != np.float64 or pos.shape != (n,) or not pos.flags.c_contiguous:
+            pos = np.ascontiguousarray(pos, dtype=np.float64).reshape(n)  # only unusual commands allocate
+        if cw.dtype != np.uint16 or not cw.flags.c_contiguous or cw.ndim != 1 or cw.shape[0] < n:
+            cw = np.ascontiguousarray(cw, dtype=np.uint16).reshape(-1)
+            if cw.shape[0] < n:
+                raise ValueError(f"bus {self.channel}: {cw.shape[0]} controlwords for {n} axes")
+        if not kern.stage_cycle(pos, cw, self._quick_stop, CW_QUICK_STOP, self.counts_per_rad, self.offset_counts,
+                                self._node_ids_arr, self._cmd_counts, self._tx_cw, self._last_cw, self._txbuf,
+                                self._tx_len, self._tx_scratch, SYNC_ID, 0x700 + self.master_node_id, 0x05,
+                                self._tx_text):
+            raise ValueError(f"bus {self.channel}: NaN position target {pos.tolist()}")
+        self._tx_dirty = not self._tx_text
 
     def _stage(self, i: int, controlword: int, target_counts: int) -> None:
-        _RPDO_FMT.pack_into(self._rpdo_msgs[i].data, 0, controlword & 0xFFFF, target_counts)
+        if not -2**31 <= int(target_counts) < 2**31:
+            raise struct.error(f"target {target_counts} outside int32")  # as packing the RPDO refused it
+        self._tx_cw[i] = controlword & 0xFFFF
+        self._cmd_counts[i] = target_counts
         self._last_cw[i] = controlword
-        self._tx = None  # encoded again by sync()
-
-    def _encode(self) -> None:
-        """The cycle's socket text (RPDOs + SYNC), encoded while staging, so that sync() is one sendall and
-        the three buses' SYNCs leave within microseconds of each other (the robots move together)."""
-        encode = getattr(self._bus, "encode_batch", None)
-        self._tx = encode(self._batch) if encode is not None else None
+        self._tx_dirty = True  # encoded again by sync()
 
     def sync(self) -> None:
         """Send every RPDO, then ONE SYNC (and the master heartbeat when due). RT-safe.
@@ -689,14 +746,18 @@ class CanopenServoGroup(Cia402Group):
         try:
             now = self.clock()
             heartbeat = bool(self.heartbeat_ms) and now - self._last_master_hb_t >= self._hb_due_s
-            send_encoded = getattr(bus, "send_encoded", None)
-            if send_encoded is not None:
+            if self._tx_text:
                 # One socket write for the cycle: RPDOs, SYNC, then the heartbeat when due (same order).
-                if self._tx is None:
-                    self._encode()
-                send_encoded(self._tx + self._hb_tx if heartbeat else self._tx)
+                if self._tx_dirty:
+                    kern.encode_cycle(self._node_ids_arr, self._tx_cw, self._cmd_counts, self._txbuf, self._tx_len,
+                                      self._tx_scratch, SYNC_ID, 0x700 + self.master_node_id, 0x05)
+                    self._tx_dirty = False
+                bus.send_encoded(self._txview[:self._tx_len[1] if heartbeat else self._tx_len[0]])
             else:
-                for msg in self._rpdo_msgs:
+                pack = _RPDO_FMT.pack_into
+                for msg, cw, target in zip(self._rpdo_msgs, self._tx_cw.tolist(), self._cmd_counts.tolist(),
+                                           strict=True):
+                    pack(msg.data, 0, cw, target)
                     bus.send(msg)
                 bus.send(self._sync_msg)
                 if heartbeat:
@@ -704,10 +765,9 @@ class CanopenServoGroup(Cia402Group):
             if heartbeat:
                 self._last_master_hb_t = now
         except Exception:  # noqa: BLE001 - counted, see docstring
-            self.counters["tx_errors"] += 1
-        age = self.fb.age_cycles
-        np.add(age, 1, out=age, where=age < _AGE_MAX)
-        self.counters["cycles"] += 1
+            self._cnt[kern.TX_ERRORS] += 1
+        kern.tick_ages(self.fb.age_cycles)
+        self._cnt[kern.CYCLES] += 1
 
     def quick_stop(self) -> None:
         """Force controlword 0x02 (quick stop) on every axis from the next sync() on. RT-safe.
@@ -716,9 +776,9 @@ class CanopenServoGroup(Cia402Group):
         STOP ACTIVE).
         """
         self._quick_stop = True
-        for i, msg in enumerate(self._rpdo_msgs):
-            _, target = _RPDO_FMT.unpack_from(msg.data, 0)
-            self._stage(i, CW_QUICK_STOP, target)
+        self._tx_cw[:] = CW_QUICK_STOP
+        self._last_cw[:] = CW_QUICK_STOP
+        self._tx_dirty = True
 
     def close(self) -> None:
         """Put the drives to NMT pre-operational (their abort-connection option stops motion), release
@@ -736,11 +796,12 @@ class CanopenServoGroup(Cia402Group):
 
                     bus.send(can.Message(arbitration_id=0x000, data=bytes([0x80, nid]), is_extended_id=False))
                 except Exception:  # noqa: BLE001 - best effort on the way out
-                    self.counters["tx_errors"] += 1
+                    self._cnt[kern.TX_ERRORS] += 1
         if bus is not None and self._own_bus:
             try:
                 bus.shutdown()
             except Exception:  # noqa: BLE001 - best effort on the way out
-                self.counters["tx_errors"] += 1
+                self._cnt[kern.TX_ERRORS] += 1
         self._bus = None
+        self._rx_cycle_head = None
         self._opened = False

@@ -18,7 +18,9 @@ import numpy as np
 
 from weldctl.errors import ConfigError, DriverError
 
+from . import rdt_kernels as _k
 from .base import WrenchSample
+from .rdt_kernels import MAX_DATAGRAMS_PER_READ, RECORD_LEN, RESTART_BACKJUMP, RESTART_STALE_RUN  # noqa: F401
 
 # ---------------------------------------------------------------------------
 # Protocol constants
@@ -43,7 +45,7 @@ FILTER_CORNER_HZ: dict[int, float | None] = {0: None, 1: 500.0, 2: 150.0, 3: 50.
 BASE_RATE_HZ = 1000.0
 
 REQUEST_LEN = 8
-RECORD_LEN = 36
+# RECORD_LEN (36) is defined with the compiled record logic in rdt_kernels and re-exported here.
 
 PACKING_UINT32 = "uint32"  # OnRobot: a proper big-endian uint32
 PACKING_OPTOFORCE = "optoforce"  # OptoForce's own driver: [hi, lo, hi, lo] of the low 16 bits
@@ -167,26 +169,9 @@ def rate_divisor(rate_hz: float) -> int:
 # Driver
 # ---------------------------------------------------------------------------
 
-#: A sequence jump further back than this is a sensor restart, not a late datagram.
-RESTART_BACKJUMP = 1000
-#: Consecutive stale records with this many distinct ascending sequence numbers are a restarted stream.
-RESTART_STALE_RUN = 3
-
-_RX_BUF_LEN = 2048  # larger than any valid datagram, so an oversized one shows its length and is dropped
-#: Bound on datagrams taken per read(), so a flood cannot hold the cycle; more than a socket buffer holds.
-MAX_DATAGRAMS_PER_READ = 1024
-
-_COUNTER_KEYS = (
-    "received",
-    "accepted",
-    "dropped_length",
-    "foreign_source",
-    "stale",
-    "gaps",
-    "restarts",
-    "status_errors",
-    "socket_errors",
-)
+# RESTART_BACKJUMP, RESTART_STALE_RUN and MAX_DATAGRAMS_PER_READ live with the record logic in rdt_kernels
+# (imported above, so they stay importable from here).
+_COUNTER_KEYS = _k.COUNTER_KEYS
 
 
 class OptoForceSensor:
@@ -200,6 +185,10 @@ class OptoForceSensor:
     as 1. A stale duplicate or a swapped pair never forms such a run, because every accepted record
     ends it.
     A nonzero status word latches in `status_latched` (first cause wins); the sample is still returned.
+
+    The rule runs compiled (drivers/rdt_kernels.py: one implementation, used by read() and ingest()); its state
+    is two preallocated arrays, `_state` (int64: stream state, latch, counters) and `_io` (uint8: receive buffer,
+    source and peer sockaddr), so a read is one kernel call.
     """
 
     def __init__(
@@ -245,6 +234,8 @@ class OptoForceSensor:
         self.counts_per_n = float(counts_per_n)
         self.counts_per_nm = float(counts_per_nm)
         self._wrench_scale = np.array([self.counts_per_n] * 3 + [self.counts_per_nm] * 3)
+        # The kernels write the newest record's wrench here; read() hands this array out and allocates the next.
+        self._wrench_next = np.zeros((2, 3))
         self.rate_hz = BASE_RATE_HZ / self._rate_div
         self.filter_code = filter_code
         self.hardware_bias = hardware_bias
@@ -255,12 +246,13 @@ class OptoForceSensor:
         self._clock = clock
 
         self._sock: socket.socket | None = None
-        self._peer: tuple | None = None  # (host, port) as recvfrom reports it
-        self._buf = bytearray(_RX_BUF_LEN)
-        self._view = memoryview(self._buf)
-        self._counters = dict.fromkeys(_COUNTER_KEYS, 0)
+        self._fd = -1
+        self._peer: tuple | None = None  # (host, port) as Python's recvfrom reports it; for ingest()
+        self._state = _k.new_state()
+        self._io = _k.new_io()
+        self._counters_view = self._state[_k.S_COUNTERS:_k.S_COUNTERS + len(_COUNTER_KEYS)]
         self._reset_stream_state()
-        self._status_latched = 0
+        _warm_kernels()
 
     # -- lifecycle ------------------------------------------------------------------------------------
 
@@ -289,8 +281,10 @@ class OptoForceSensor:
                 f"F/T sensor {where}: cannot bind local UDP port {self.local_port}: {exc}"
             ) from exc
         self._sock = sock
+        self._fd = sock.fileno()
         self._peer = tuple(sockaddr[:2])
         self._sockaddr = sockaddr
+        self._set_peer_sockaddr(family, sockaddr)
         self._reset_stream_state()
         try:
             for _ in range(self.start_retries):
@@ -314,9 +308,10 @@ class OptoForceSensor:
             self._sock.sendto(encode_request(CMD_STOP, 0, self.packing), self._sockaddr)
         except OSError:
             # stop is best effort (UDP may lose it anyway); closing must still succeed
-            self._counters["socket_errors"] += 1
+            self._state[_k.C_SOCKET_ERRORS] += 1
         self._sock.close()
         self._sock = None
+        self._fd = -1
 
     def __enter__(self) -> OptoForceSensor:
         self.open()
@@ -330,94 +325,68 @@ class OptoForceSensor:
     def read(self) -> WrenchSample | None:
         """Drain the socket and return the newest valid sample not returned before, else None.
 
-        Real-time safe: never blocks (non-blocking recv_into a preallocated buffer until EAGAIN, at most
-        MAX_DATAGRAMS_PER_READ per call); malformed, foreign and stale datagrams are counted and dropped,
-        never raised. Raises DriverError only when called on a closed sensor (a programming error).
+        Real-time safe: never blocks; one compiled call (rdt_kernels.drain_socket) takes datagrams with a
+        non-blocking recvfrom into a preallocated buffer until EAGAIN, at most MAX_DATAGRAMS_PER_READ per call;
+        malformed, foreign and stale datagrams are counted and dropped, never raised. `t_s` is the injected clock
+        read once, right after a drain that accepted a record (not per datagram: records taken in one drain
+        arrived within that call). Raises DriverError only when called on a closed sensor (a programming error).
         """
-        sock = self._sock
-        if sock is None:
+        if self._sock is None:
             raise DriverError(f"F/T sensor {self.address}:{self.port}: read() before open()")
-        self._drain(sock)
-        if not self._fresh:
+        # Every numpy call costs microseconds here, as the cycle's sleep leaves the caches cold: the kernel
+        # returns the sample's ints and has already written its wrench, so only one allocation is left.
+        accepted, fresh, seq, ft_seq, status = _k.drain_socket(
+            self._fd, self._io, self._state, self._wrench_scale, self._wrench_next, True)
+        if accepted:
+            self._last_t_s = self._clock()
+        if not fresh:
             return None
-        self._fresh = False
-        # One array for the six values (the same IEEE quotients as two), frozen before its two views are
-        # taken, so they are read-only too: the sample is frozen, since consumers share it.
-        wrench = np.array(self._last_counts, dtype=float)
-        wrench /= self._wrench_scale
-        wrench.flags.writeable = False
-        force_n = wrench[0:3]
-        torque_nm = wrench[3:6]
-        return WrenchSample(
-            t_s=self._last_t_s,
-            seq=self._last_seq,
-            ft_seq=self._last_ft_seq,
-            status=self._last_status,
-            force_n=force_n,
-            torque_nm=torque_nm,
-        )
+        # Frozen before its two row views are taken, so they are read-only too: consumers share the sample.
+        wrench = self._wrench_next
+        self._wrench_next = np.empty((2, 3))
+        wrench.setflags(write=False)
+        return WrenchSample(t_s=self._last_t_s, seq=seq, ft_seq=ft_seq, status=status,
+                            force_n=wrench[0], torque_nm=wrench[1])
 
     def ingest(self, data: bytes | bytearray | memoryview, source: tuple) -> bool:
-        """Apply one datagram as if received from `source`; True if it became the newest sample.
+        """Apply one datagram as if received from `source`; True if it became the newest sample (stamped with
+        the clock now). The same compiled rule as read() (rdt_kernels.ingest_datagram).
 
-        Real-time safe. Every datagram lands in exactly one of accepted, dropped_length,
-        foreign_source or stale, so received == accepted + dropped_length + foreign_source + stale.
+        Not for the cycle (it converts `data`). Every datagram lands in exactly one of accepted,
+        dropped_length, foreign_source or stale, so received == accepted + dropped_length + foreign_source + stale.
         """
-        counters = self._counters
-        counters["received"] += 1
         peer = self._peer
-        if peer is not None and source != peer and tuple(source[:2]) != peer:  # IPv6 sources carry 4 fields
-            counters["foreign_source"] += 1
+        from_peer = peer is None or source == peer or tuple(source[:2]) == peer  # IPv6 sources carry 4 fields
+        n = len(data)
+        io = self._io
+        if from_peer and n == RECORD_LEN:  # the kernel reads the bytes only then
+            io[:RECORD_LEN] = np.frombuffer(data, dtype=np.uint8)
+        if not _k.ingest_datagram(io, n, from_peer, self._state, self._wrench_scale, self._wrench_next):
             return False
-        if len(data) != RECORD_LEN:
-            counters["dropped_length"] += 1
-            return False
-        seq, ft_seq, status, *counts = _RECORD.unpack_from(data)
-        last = self._last_seq
-        if last is not None:
-            d = seq_diff(seq, last)
-            if d >= 1:
-                counters["gaps"] += d - 1
-            elif d < -RESTART_BACKJUMP or self._extends_stale_run(seq):
-                counters["restarts"] += 1
-            else:
-                counters["stale"] += 1
-                return False
-        self._stale_run = 0
-        counters["accepted"] += 1
-        if status != 0:
-            counters["status_errors"] += 1
-            if self._status_latched == 0:
-                self._status_latched = status
-        self._last_seq = seq
-        self._last_ft_seq = ft_seq
-        self._last_status = status
-        self._last_counts = counts
         self._last_t_s = self._clock()
-        self._fresh = True
         return True
 
     # -- diagnostics ----------------------------------------------------------------------------------
 
     def counters(self) -> dict[str, int]:
         """Snapshot of the datagram counters (plain ints). Real-time safe."""
-        return dict(self._counters)
+        return dict(zip(_COUNTER_KEYS, self._counters_view.tolist(), strict=True))
 
     @property
     def status_latched(self) -> int:
         """First nonzero status word seen since construction or the last clear, 0 if none.
         Real-time safe."""
-        return self._status_latched
+        return int(self._state[_k.S_STATUS_LATCHED])
 
     def clear_status_latch(self) -> None:
         """Forget the latched status (operator acknowledgement). Real-time safe."""
-        self._status_latched = 0
+        self._state[_k.S_STATUS_LATCHED] = 0
 
     @property
     def last_seq(self) -> int | None:
         """RDT sequence of the newest accepted record (the resynchronisation reference), None before any.
         Real-time safe."""
-        return self._last_seq
+        return int(self._state[_k.S_LAST_SEQ]) if self._state[_k.S_HAS_LAST] else None
 
     @property
     def local_address(self) -> tuple | None:
@@ -433,39 +402,34 @@ class OptoForceSensor:
     # -- internals ------------------------------------------------------------------------------------
 
     def _reset_stream_state(self) -> None:
-        self._last_seq: int | None = None
-        self._last_ft_seq = 0
-        self._last_status = 0
-        self._last_counts: list[int] = [0] * 6
+        """Forget the stream (no reference sequence, no fresh record); keeps counters, latch and peer."""
+        self._state[:_k.S_STREAM_END] = 0
         self._last_t_s = 0.0
-        self._fresh = False
-        self._stale_run = 0
-        self._stale_run_seq = 0
 
-    def _extends_stale_run(self, seq: int) -> bool:
-        """Count distinct ascending sequence numbers among consecutive stale records; True once there
-        are RESTART_STALE_RUN of them. Duplicates and swapped pairs inside the run neither extend nor
-        break it, so a restarted stream that also reorders still resynchronises."""
-        if self._stale_run == 0:
-            self._stale_run = 1
-            self._stale_run_seq = seq
-        elif seq_diff(seq, self._stale_run_seq) >= 1:
-            self._stale_run += 1
-            self._stale_run_seq = seq
-        return self._stale_run >= RESTART_STALE_RUN
+    def _set_peer_sockaddr(self, family: int, sockaddr: tuple) -> None:
+        """Write the sensor's raw sockaddr (Linux layout) and the mask of the bytes a source must match (family,
+        port, address) into the io buffer, so the drain kernel checks sources without Python's address tuples."""
+        io, state = self._io, self._state
+        io[_k.IO_PEER:_k.IO_SRCLEN] = 0
+        raw_family = struct.pack("=H", family)  # sa_family_t is in host byte order, the port in network order
+        raw_port = struct.pack(">H", sockaddr[1])
+        if family == socket.AF_INET:  # sockaddr_in: family, port, in_addr, 8 bytes of zero
+            raw = raw_family + raw_port + socket.inet_pton(family, sockaddr[0]) + bytes(8)
+            mask = b"\xff" * 8 + bytes(8)
+        elif family == socket.AF_INET6:  # sockaddr_in6: family, port, flowinfo, in6_addr, scope id
+            raw = raw_family + raw_port + bytes(4) + socket.inet_pton(family, sockaddr[0].split("%", 1)[0]) + bytes(4)
+            mask = b"\xff" * 4 + bytes(4) + b"\xff" * 16 + bytes(4)
+        else:
+            raise DriverError(f"F/T sensor {self.address}:{self.port}: unsupported address family {family}")
+        io[_k.IO_PEER:_k.IO_PEER + len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+        io[_k.IO_MASK:_k.IO_MASK + len(mask)] = np.frombuffer(mask, dtype=np.uint8)
+        state[_k.S_PEER_LEN] = len(raw)
 
-    def _drain(self, sock: socket.socket) -> None:
-        view = self._view
-        for _ in range(MAX_DATAGRAMS_PER_READ):
-            try:
-                n, source = sock.recvfrom_into(self._buf)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                # e.g. ECONNREFUSED from an ICMP error: count it and stop this drain, the next read retries
-                self._counters["socket_errors"] += 1
-                return
-            self.ingest(view[:n], source)
+    def _drain(self) -> None:
+        """One compiled drain of the socket that leaves the newest record fresh for read(); stamps the clock
+        once if it accepted a record (read() inlines the same call, taking the record)."""
+        if _k.drain_socket(self._fd, self._io, self._state, self._wrench_scale, self._wrench_next, False)[0] > 0:
+            self._last_t_s = self._clock()
 
     def _send_start_sequence(self) -> None:
         # Bias off is sent explicitly, so a tare left on by a previous client does not persist.
@@ -487,12 +451,27 @@ class OptoForceSensor:
                 return False
             readable, _, _ = select.select([self._sock], [], [], remaining)
             if readable:
-                self._drain(self._sock)
-                if self._fresh:
+                self._drain()
+                if self._state[_k.S_FRESH]:
                     return True
 
 
 RdtSensor = OptoForceSensor
+
+_kernels_warm = False
+
+
+def _warm_kernels() -> None:
+    """Compile (or load from numba's disk cache) both kernels once per process, at construction, never in the
+    cycle: on scratch state, a drain of fd -1 (EBADF, counted in the scratch counters) and one record."""
+    global _kernels_warm
+    if _kernels_warm:
+        return
+    state, io, scale, wrench = _k.new_state(), _k.new_io(), np.ones(6), np.zeros((2, 3))
+    _k.drain_socket(-1, io, state, scale, wrench, True)
+    io[:RECORD_LEN] = np.frombuffer(encode_record(1, 1, 0, [0] * 6), dtype=np.uint8)
+    _k.ingest_datagram(io, RECORD_LEN, True, state, scale, wrench)
+    _kernels_warm = True
 
 
 def _is_loopback(host: str) -> bool:

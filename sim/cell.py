@@ -78,6 +78,11 @@ TRUTH_COLUMNS = ("t_mono", "h_int_fx", "h_int_fy", "h_int_fz", "h_int_tx", "h_in
 SYNC_SPREAD_ROWS = 4096  # cycles of SYNC spread kept for status (20 s at 5 ms)
 MAX_BACKLOG_S = 0.25  # a backlog beyond this is dropped rather than worked off
 IPC_BUDGET_S = 0.0003
+# After a late wake-up the emulated sensors send at most this many records at once (the rest are skipped and the
+# driver counts them as gaps). Every record of one plant chunk carries the same wrench (the plant's newest sample),
+# so a longer burst would be copies, and a real sensor, whose sampling does not wait for a host loop, never sends
+# them in a burst (in the slowest 1 % of `bench io` cycles the daemon found 20-25 datagrams per sensor).
+SENSOR_MAX_BURST = 2
 WARMUP_S = 0.02  # plant time stepped before serving, so the first real ticks do not build caches
 _TORQUE_RAMP_STATES = (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT_REACTION_ACTIVE)
 _SENSOR_INJECT = FAULT_KINDS + ("sensor_clear",)
@@ -287,7 +292,8 @@ class SimCell:
             for i, s in enumerate(self.sensor_cfg):
                 self.sensors.append(FtSensorEmulator(
                     source=self._source(i), port=s.port, host=s.address, counts_per_n=s.counts_per_n,
-                    counts_per_nm=s.counts_per_nm, clock=self.clock, seed=self.scenario.spec.seed + i))
+                    counts_per_nm=s.counts_per_nm, clock=self.clock, seed=self.scenario.spec.seed + i,
+                    max_burst=SENSOR_MAX_BURST))
             self.ipc = IpcServer(self.control_path, self.handlers)
             self.ipc.open()
         except OSError as exc:

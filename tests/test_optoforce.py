@@ -6,6 +6,7 @@ import random
 import select
 import socket
 import struct
+import sys
 import threading
 import time
 
@@ -548,3 +549,311 @@ def test_wrench_to_counts_matches_elementwise_saturation_on_seeded_cases():
         for fa, ta in ((f, t), (tuple(f), tuple(t)), (np.array(f), np.array(t))):
             got = wrench_to_counts(fa, ta, 1e4, 1e5)
             assert got == want and all(type(c) is int for c in got)
+
+
+# ---------------------------------------------------------------------------
+# Compiled record logic (drivers/rdt_kernels.py) against the pure-Python rule it replaced
+# ---------------------------------------------------------------------------
+
+
+class RefRdt:
+    """Oracle: OptoForceSensor.ingest as it was before the numba kernels (same logic, dict counters), plus the
+    fields of the newest accepted record that read() turns into a WrenchSample."""
+
+    def __init__(self, peer=None):
+        self.peer = peer
+        self.counters = dict.fromkeys(
+            ("received", "accepted", "dropped_length", "foreign_source", "stale", "gaps", "restarts",
+             "status_errors", "socket_errors"), 0)
+        self.last_seq = None
+        self.sample = None  # (seq, ft_seq, status, counts) of the newest accepted record
+        self.status_latched = 0
+        self.stale_run = 0
+        self.stale_run_seq = 0
+
+    def extends_stale_run(self, seq):
+        if self.stale_run == 0:
+            self.stale_run = 1
+            self.stale_run_seq = seq
+        elif seq_diff(seq, self.stale_run_seq) >= 1:
+            self.stale_run += 1
+            self.stale_run_seq = seq
+        return self.stale_run >= 3  # RESTART_STALE_RUN
+
+    def ingest(self, data, source):
+        counters = self.counters
+        counters["received"] += 1
+        peer = self.peer
+        if peer is not None and source != peer and tuple(source[:2]) != peer:
+            counters["foreign_source"] += 1
+            return False
+        if len(data) != 36:
+            counters["dropped_length"] += 1
+            return False
+        seq, ft_seq, status, *counts = struct.unpack(">III6i", data)
+        last = self.last_seq
+        if last is not None:
+            d = seq_diff(seq, last)
+            if d >= 1:
+                counters["gaps"] += d - 1
+            elif d < -RESTART_BACKJUMP or self.extends_stale_run(seq):
+                counters["restarts"] += 1
+            else:
+                counters["stale"] += 1
+                return False
+        self.stale_run = 0
+        counters["accepted"] += 1
+        if status != 0:
+            counters["status_errors"] += 1
+            if self.status_latched == 0:
+                self.status_latched = status
+        self.last_seq = seq
+        self.sample = (seq, ft_seq, status, tuple(counts))
+        return True
+
+
+_EXTREME_COUNTS = (0, 1, -1, 2**31 - 1, -(2**31))
+_PEER_ADDR = ("127.0.0.1", 49152)
+_FOREIGN_ADDRS = (("127.0.0.1", 49153), ("127.0.0.2", 49152), ("10.0.0.1", 5))
+
+
+def random_rdt_stream(rng, n):
+    """A seeded stream of (datagram, from_peer) mixing every case of the sequence rule: in order, gaps up to and
+    past 2**31, duplicates, swapped pairs, wraps at 2**32, restarts far and near (around RESTART_BACKJUMP),
+    nonzero status, extreme counts, wrong lengths, random bytes and datagrams from foreign sources."""
+
+    def record(s):
+        status = 0 if rng.random() < 0.85 else rng.choice([1, 0x80000000, U32 - 1, rng.randrange(1, U32)])
+        counts = [rng.choice(_EXTREME_COUNTS) if rng.random() < 0.2 else rng.randrange(-(2**31), 2**31)
+                  for _ in range(6)]
+        ft = s if rng.random() < 0.7 else rng.randrange(U32)
+        return encode_record(s, ft, status, counts)
+
+    seq = rng.choice([rng.randrange(U32), U32 - rng.randrange(1, 30), rng.randrange(0, 100)])
+    history = [seq]
+    out = []
+    while len(out) < n:
+        r = rng.random()
+        if r < 0.40:
+            seq = (seq + 1) % U32
+        elif r < 0.48:
+            seq = (seq + rng.choice([2, 3, rng.randrange(2, 5000), 2**31 - 1, 2**31, 2**31 + 1,
+                                     rng.randrange(U32)])) % U32
+        elif r < 0.56:  # duplicate of a recent record
+            out.append((record(rng.choice(history[-8:])), True))
+            continue
+        elif r < 0.62:  # swapped pair
+            out.append((record((seq + 2) % U32), True))
+            out.append((record((seq + 1) % U32), True))
+            seq = (seq + 2) % U32
+            history.append(seq)
+            continue
+        elif r < 0.65:  # restart far back or from a small number
+            seq = rng.choice([rng.randrange(0, 50), (seq - rng.randrange(1001, 2**31)) % U32])
+        elif r < 0.69:  # restart near: within RESTART_BACKJUMP, caught by the stale-run rule
+            seq = (seq - rng.choice([1, 2, 999, 1000, 1001, rng.randrange(1, 1000)])) % U32
+        elif r < 0.71:  # just below the wrap
+            seq = U32 - rng.randrange(1, 5)
+        elif r < 0.79:  # wrong length
+            length = rng.choice([0, 1, 8, 35, 37, 72, 2000, rng.randrange(0, 100)])
+            if length == 36:
+                length = 35
+            out.append((rng.randbytes(length) if rng.random() < 0.5 else (record(seq) * 60)[:length], True))
+            continue
+        elif r < 0.87:  # foreign source, with a record that would otherwise be accepted
+            out.append((record((seq + rng.randrange(1, 10)) % U32), False))
+            continue
+        elif r < 0.90:  # 36 random bytes: a record with arbitrary fields
+            out.append((rng.randbytes(36), True))
+            continue
+        else:
+            seq = (seq + rng.choice([1, 1, 2])) % U32
+        history.append(seq)
+        out.append((record(seq), True))
+    return out[:n]
+
+
+def _state_sample(d):
+    """(seq, ft_seq, status, counts) of the driver's newest accepted record, read from its kernel state."""
+    from weldctl.drivers import rdt_kernels as k
+
+    s = d._state
+    return (int(s[k.S_LAST_SEQ]), int(s[k.S_FT_SEQ]), int(s[k.S_STATUS]),
+            tuple(int(c) for c in s[k.S_COUNTS:k.S_COUNTS + 6]))
+
+
+def test_kernel_matches_reference_rule_on_seeded_streams():
+    """The compiled rule behind ingest() equals the old pure-Python rule on every datagram of 300 seeded streams:
+    same verdict, counters, reference sequence, status latch and newest record."""
+    kinds = {"gaps": 0, "stale": 0, "restarts": 0, "foreign_source": 0, "dropped_length": 0, "status_errors": 0}
+    for seed in range(300):
+        rng = random.Random(seed)
+        d = OptoForceSensor("127.0.0.1")
+        d._peer = _PEER_ADDR
+        ref = RefRdt(_PEER_ADDR)
+        for data, from_peer in random_rdt_stream(rng, 200):
+            source = _PEER_ADDR if from_peer else rng.choice(_FOREIGN_ADDRS)
+            if from_peer and rng.random() < 0.1:
+                source = (*_PEER_ADDR, 0, 0)  # an IPv6-shaped 4-tuple whose first two fields match
+            data = rng.choice([bytes, bytearray, memoryview])(data)
+            assert d.ingest(data, source) == ref.ingest(bytes(data), source), seed
+            assert d.counters() == ref.counters, seed
+            assert d.last_seq == ref.last_seq and d.status_latched == ref.status_latched, seed
+            if ref.sample is not None:
+                assert _state_sample(d) == ref.sample, seed
+                # the wrench read() will hand out: the same IEEE quotients as counts / scale in numpy
+                expected = np.array(ref.sample[3], dtype=float) / np.array([1e4] * 3 + [1e5] * 3)
+                assert np.array_equal(d._wrench_next.ravel(), expected), seed
+            if rng.random() < 0.01:
+                d.clear_status_latch()
+                ref.status_latched = 0
+        for key in kinds:
+            kinds[key] += ref.counters[key]
+    assert all(v > 100 for v in kinds.values()), kinds  # every branch of the rule was exercised, many times
+
+
+def test_kernel_counters_are_plain_ints_and_reset_keeps_them():
+    d = OptoForceSensor("127.0.0.1")
+    d.ingest(rec(5, status=3), ("h", 1))
+    d.ingest(rec(9), ("h", 1))
+    c = d.counters()
+    assert all(type(v) is int for v in c.values()) and type(d.last_seq) is int and type(d.status_latched) is int
+    assert c["accepted"] == 2 and c["gaps"] == 3 and d.status_latched == 3
+    d._reset_stream_state()
+    assert d.last_seq is None and d.counters() == c and d.status_latched == 3
+    assert d.ingest(rec(1), ("h", 1))  # no reference after a reset: anything valid is accepted, no restart
+    assert d.counters()["restarts"] == 0
+
+
+def _wait_queued(seconds=0.05):
+    # Loopback UDP normally queues a datagram before sendto returns; on a loaded machine the softirq may run
+    # a little later, so give it time before the single read that must see everything.
+    time.sleep(seconds)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_one_read_drains_mixed_batch_over_loopback(peer, driver, seed):
+    """A batch (valid, duplicate, reordered, short, long, oversized, foreign) queued on the real socket is
+    drained by one read(): every datagram counted as the old rule counts it, the newest valid record returned."""
+    rng = random.Random(1000 + seed)
+    ref = RefRdt(("127.0.0.1", peer.port))
+    ref.ingest(rec(1), ("127.0.0.1", peer.port))  # the record open_driver answered with
+    assert driver.counters() == ref.counters
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    try:
+        for _ in range(3):
+            stream = random_rdt_stream(rng, 40)
+            stream.insert(rng.randrange(len(stream)), (bytes(3000), True))  # oversized: truncated, still dropped
+            stream.insert(rng.randrange(len(stream)), (rec(ref.last_seq + 5 if ref.last_seq else 5), False))
+            before = ref.sample
+            for data, from_peer in stream:
+                if from_peer:
+                    peer.send(data)
+                    ref.ingest(data, ("127.0.0.1", peer.port))
+                else:
+                    other.sendto(data, driver.local_address)
+                    ref.ingest(data, other.getsockname())
+            _wait_queued()
+            sample = driver.read()
+            assert driver.counters() == ref.counters
+            assert driver.last_seq == ref.last_seq and driver.status_latched == ref.status_latched
+            if ref.sample is before:  # nothing accepted in this batch (possible, if unlikely)
+                assert sample is None
+            else:
+                seq, ft_seq, status, counts = ref.sample
+                assert (sample.seq, sample.ft_seq, sample.status) == (seq, ft_seq, status)
+                np.testing.assert_array_equal(sample.force_n, np.array(counts[:3], dtype=float) / 10000.0)
+                np.testing.assert_array_equal(sample.torque_nm, np.array(counts[3:], dtype=float) / 100000.0)
+                assert not sample.force_n.flags.writeable
+            assert driver.read() is None  # drained: nothing new
+    finally:
+        other.close()
+
+
+def test_one_read_drains_scripted_batch(peer, driver):
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    try:
+        peer.send(rec(2), rec(3), bytes(35))
+        other.sendto(rec(50, counts=(9, 9, 9, 9, 9, 9)), driver.local_address)
+        peer.send(rec(3), rec(5, status=0x40), rec(4), rec(6, counts=(60000, 0, 0, 0, 0, -600000)))
+        _wait_queued()
+        sample = driver.read()
+    finally:
+        other.close()
+    assert sample.seq == 6 and sample.status == 0
+    np.testing.assert_array_equal(sample.force_n, [6.0, 0.0, 0.0])
+    np.testing.assert_array_equal(sample.torque_nm, [0.0, 0.0, -6.0])
+    c = driver.counters()
+    assert c == {"received": 9, "accepted": 5, "dropped_length": 1, "foreign_source": 1, "stale": 2, "gaps": 1,
+                 "restarts": 0, "status_errors": 1, "socket_errors": 0}
+    assert driver.status_latched == 0x40
+    assert driver.read() is None
+
+
+def test_timestamp_once_per_read(peer):
+    ticks = iter(range(100, 200))
+    d, _ = open_driver(peer, clock=lambda: float(next(ticks)))
+    assert d.read().t_s == 100.0
+    peer.send(rec(2), rec(3), rec(4))
+    _wait_queued()
+    assert d.read().t_s == 101.0  # three records accepted in one drain: the clock was read once
+    peer.send(rec(4), bytes(3))  # nothing accepted: the clock is not read
+    _wait_queued()
+    assert d.read() is None
+    peer.send(rec(5))
+    _wait_queued()
+    assert d.read().t_s == 102.0
+    d.close()
+
+
+def test_foreign_port_dropped_over_ipv6_loopback():
+    try:
+        sensor = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+        sensor.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback")
+    sensor.settimeout(2.0)
+    d = OptoForceSensor("::1", sensor.getsockname()[1], start_timeout_s=1.0)
+    thread = threading.Thread(target=d.open)
+    thread.start()
+    client = None
+    for _ in range(4):
+        _, client = sensor.recvfrom(64)
+    sensor.sendto(rec(1), client)
+    thread.join(5.0)
+    other = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    other.bind(("::1", 0))
+    try:
+        assert d.read().seq == 1
+        other.sendto(rec(7), client)
+        sensor.sendto(rec(2), client)
+        _wait_queued()
+        assert d.read().seq == 2
+        c = d.counters()
+        assert c["foreign_source"] == 1 and c["accepted"] == 2 and c["received"] == 3
+    finally:
+        other.close()
+        d.close()
+        sensor.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="IP_RECVERR is Linux's")
+def test_socket_error_counted_and_next_read_recovers(peer, driver):
+    # With IP_RECVERR (11 in <linux/in.h>) an unconnected UDP socket reports an ICMP port unreachable as
+    # ECONNREFUSED on its next receive: the drain counts it and stops, the next read carries on.
+    driver._sock.setsockopt(socket.IPPROTO_IP, 11, 1)
+    closed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    closed.bind(("127.0.0.1", 0))
+    closed_port = closed.getsockname()[1]
+    closed.close()
+    driver._sock.sendto(b"x", ("127.0.0.1", closed_port))
+    _wait_queued()
+    assert driver.read() is None
+    assert driver.counters()["socket_errors"] == 1
+    peer.send(rec(2))
+    _wait_queued()
+    assert driver.read().seq == 2
+    c = driver.counters()
+    assert c["socket_errors"] == 1 and c["received"] == 2
