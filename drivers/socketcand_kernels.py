@@ -365,11 +365,11 @@ def apply_frame(arb, data, dlen, now_s, route, state_lut, offset_counts, counts_
         return
     kind = route[arb] >> 8
     i = route[arb] & 0xFF
+    if dlen < 0:  # an id of ours with an unreadable payload, an SDO response's too (the old Python ingest's rule)
+        counters[RX_MALFORMED] += 1
+        return
     if kind == ROUTE_SDO:
         counters[RX_IGNORED] += 1
-        return
-    if dlen < 0:
-        counters[RX_MALFORMED] += 1
         return
     if kind == ROUTE_TPDO:
         if dlen != 6:

@@ -266,6 +266,9 @@ def run(args) -> int:
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
+            # Where the cycle's time goes, per stage (p50 / p99 / max in us), as `weldctl bench cycle` reports it.
+            "stages_us": {name: {q: h[f"{q}_us"] for q in ("p50", "p99", "max")}
+                          for name, h in stats["stages"].items()},
             # How far apart the three buses' SYNCs reached the emulated drives (the robots' relative timing).
             "sync_spread_us": sim_status["sync_spread_us"],
             "drive_watchdog_floor_ms": DEMO_WATCHDOG_FLOOR_MS,
