@@ -109,3 +109,20 @@ def test_following_error_torch_and_collision(lim):
     assert safety.check_torch(lim, 0.0019, 3) is None
     assert safety.check_collision(lim, 0b10, 4) is None
     assert safety.check_collision(lim, 0b11, 4).source == "collision"
+
+
+def test_following_reference_is_the_command_as_old_as_the_feedback():
+    """The following-error reference of axis i is the command sent delay_i + age_i cycles ago (age capped at
+    age_max): a TPDO that arrived a cycle late is compared with the command it answered, not a newer one."""
+    rng = np.random.default_rng(7)
+    rows, n = 8, 18
+    for _ in range(200):
+        ring = rng.normal(size=(rows, n))
+        cycle = int(rng.integers(0, 10_000))
+        delay = rng.integers(1, 4, size=n).astype(np.int64)
+        age = rng.integers(0, 9, size=n).astype(np.int64)
+        age_max = int(rng.integers(0, 5))
+        out = np.zeros(n)
+        safety.sent_reference_kernel(ring, cycle, delay, age, age_max, out)
+        for i in range(n):
+            assert out[i] == ring[(cycle - delay[i] - min(age[i], age_max)) % rows, i]

@@ -1,5 +1,6 @@
 """`weldctl demo`: the simulated cell and the daemon as separate processes on loopback, welding the paper's seam."""
 
+import contextlib
 import json
 import os
 import shutil
@@ -150,6 +151,7 @@ def run(args) -> int:
     sock = work / "weldctl.sock"
     telemetry = work / "telemetry.msgpack"
     cellp = daemon = None
+    cpus_before = os.sched_getaffinity(0)
     summary = {}
     completed = False
     try:
@@ -159,7 +161,7 @@ def run(args) -> int:
         # cell uses 60-70 % of a CPU and more while it catches up, so under SCHED_FIFO it could use up the
         # budget and stall 50 ms, which the daemon sees as stale feedback and silent sensors. So the cell
         # runs SCHED_OTHER on a CPU of its own, and the daemon (~20 % of a CPU) SCHED_FIFO on the other.
-        cpus = sorted(os.sched_getaffinity(0))
+        cpus = sorted(cpus_before)
         cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
         # The grippers start open (the pipes in their fixture) so the wrist sensors can be calibrated first.
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
@@ -175,6 +177,15 @@ def run(args) -> int:
                          "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority),
                          "--cpu", str(cpu_daemon)],
                         work / "daemon.log", "weldctl daemon ready")
+        if cpu_cell >= 0:
+            # This process too stays off the daemon's CPU (the daemon's own helper processes already do), as
+            # isolcpus would keep housekeeping away: on a kernel without PREEMPT_RT (this VM's runs preempt=none:
+            # CONFIG_PREEMPT_NONE, no `preempt=` override) a SCHED_OTHER task inside a system call delays a
+            # SCHED_FIFO wake-up on its CPU until it returns or reschedules.
+            try:
+                os.sched_setaffinity(0, {cpu_cell})
+            except OSError as exc:
+                say(f"demo: stays on every CPU ({exc})")
         seen: list[str] = []  # every state `status` reported over the socket, in order
         with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
             def wait_for(states, label):
@@ -303,6 +314,8 @@ def run(args) -> int:
     finally:
         rc_d, rc_c = _stop(daemon), _stop(cellp)
         summary["exit_codes"] = {"daemon": rc_d, "sim_cell": rc_c}
+        with contextlib.suppress(OSError):  # main() may run inside a longer-lived process (the tests)
+            os.sched_setaffinity(0, cpus_before)
     summary["completed"] = completed
     if completed and not args.keep:  # a temporary directory, in RAM on tmpfs: kept only for a post-mortem
         shutil.rmtree(work, ignore_errors=True)

@@ -139,6 +139,10 @@ class Daemon:
         self._sent_ring = np.zeros((SENT_RING, n))
         self._q_ref = np.zeros(n)
         self._fb_delay = [min(SENT_RING - 1, max(1, int(getattr(g, "feedback_delay_cycles", 1)))) for g in self.servos]
+        self._fb_delay_axis = np.repeat(np.array(self._fb_delay, dtype=np.int64), 6)
+        self._fb_age = np.zeros(n, dtype=np.int64)
+        # Older feedback than this is the stale-feedback monitor's (tpdo_timeout_cycles) and the ring's limit.
+        self._fb_age_max = max(0, min(SENT_RING - 1 - max(self._fb_delay), int(cell.safety.tpdo_timeout_cycles)))
         self._q_sub = np.zeros(n)
         self._h_ext, self._h_int = np.zeros(6), np.zeros(6)
         self._h_E, self._h_I = np.zeros(12), np.zeros(12)
@@ -167,9 +171,13 @@ class Daemon:
 
     # ------------------------------------------------------------------ setup (may block)
     def _sent_reference(self) -> np.ndarray:
-        """Per robot, the command sent feedback_delay_cycles ago: what this cycle's feedback should show."""
-        for j, d in enumerate(self._fb_delay):
-            self._q_ref[6 * j:6 * j + 6] = self._sent_ring[(self.cycle - d) % SENT_RING, 6 * j:6 * j + 6]
+        """Per axis, the command sent feedback_delay_cycles plus the feedback's age ago: what this cycle's
+        feedback should show (safety.sent_reference_kernel). RT-safe."""
+        age = self._fb_age
+        for j, g in enumerate(self.servos):
+            age[6 * j:6 * j + 6] = g.fb.age_cycles
+        safety.sent_reference_kernel(self._sent_ring, self.cycle, self._fb_delay_axis, age, self._fb_age_max,
+                                     self._q_ref)
         return self._q_ref
 
     def open(self) -> None:

@@ -136,6 +136,17 @@ def _drives_kernel(state, fault, age, emcy_count, emcy_seen, expect_enabled, tpd
 
 
 @numba.njit(cache=True)
+def sent_reference_kernel(ring, cycle, delay, age, age_max, out):
+    """Per axis the command sent delay + age cycles ago, from the ring of sent commands (row = cycle % rows):
+    feedback whose TPDO last arrived `age` cycles ago (the drivers' age_cycles, capped at age_max) shows the
+    drive where that command had put it, so a TPDO one cycle late is not a cycle of following error. Writes out."""
+    rows = ring.shape[0]
+    for i in range(out.size):
+        a = min(max(np.int64(age[i]), 0), age_max)
+        out[i] = ring[(cycle - delay[i] - a) % rows, i]
+
+
+@numba.njit(cache=True)
 def _following_kernel(q_sent, q_fb, err_max):
     """The first axis whose |q_sent - q_fb| exceeds its limit, or -1."""
     for i in range(q_sent.size):
@@ -230,6 +241,7 @@ def warm_up() -> None:
     _drives_kernel(np.zeros(6, np.int8), np.zeros(6, bool), np.zeros(6, np.uint32), np.zeros(6, np.uint32),
                    np.zeros(6, np.int64), True, 6, _OP_ENABLED)
     _following_kernel(z18, z18, np.ones(18))
+    sent_reference_kernel(np.zeros((8, 18)), 0, np.ones(18, np.int64), np.zeros(18, np.int64), 3, z18.copy())
     _command_kernel(z18, z18.copy(), z18.copy(), z18.copy(), 3, -np.ones(18), np.ones(18), np.ones(18),
                     np.ones(18), np.ones(18), 0.005, COMMAND_RTOL, 3, z18.copy(), z18.copy(), z18.copy())
     _forces_kernel(z12, z6, z6, z6, 1.0, 1.0, 1.0, np.zeros(4))
