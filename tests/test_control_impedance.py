@@ -209,6 +209,7 @@ def test_m_without_b_names_axis():
     ("sigma", -0.1, r"sigma\[0\] = -0.1"),
     ("max_correction", [0.01, 0.01, 0, 1, 1, 1], r"max_correction\[2\] = 0.0 must be > 0"),
     ("max_integral", [1, 1, 1, -1, 1, 1], r"max_integral\[3\]"),
+    ("max_correction_speed", [0.01, 0, 0.01, 1, 1, 1], r"max_correction_speed\[1\] = 0.0 must be > 0"),
     ("lambda_s", 0.0, r"lambda_s = 0.0"),
     ("M", [1, 1, 1], r"M must have 6 entries"),
 ])
@@ -437,6 +438,34 @@ def test_a_correction_running_into_the_clamp_keeps_a_small_jerk():
     assert e[-1] == 0.01 and s.x[0] == g.sat_end[0] and s.v[0] == 0.0
     hard = v / LAMBDA_S**2
     assert jerk[50:].max() < 0.01 * hard, (jerk[50:].max(), hard)
+
+
+def test_the_rate_clamp_bounds_the_correction_speed_and_its_jerk_in_the_clamp():
+    """max_correction_speed caps the rate v (x moves at most cap * lambda per cycle, exactly that while the
+    error would drive it faster), and the soft clamp then brakes a slower correction: its jerk scales with
+    v^3 (impedance_step's docstring), (cap / v_free)^3 of the uncapped one."""
+    cap = 0.005
+    free = make_gains(sigma=0.0, max_correction=0.01)
+    capped = ImpedanceGains(M=free.M, B=free.B, sigma=0.0, lambda_s=LAMBDA_S, max_correction=0.01,
+                            max_integral=np.inf, max_correction_speed=[cap] * 3 + [np.inf] * 3)
+    runs = {}
+    for name, g in (("free", free), ("capped", capped)):
+        s = ImpedanceState()
+        e, x, v = np.empty(900), np.empty(900), np.empty(900)
+        for k in range(900):
+            e[k] = impedance_step(g, s, np.full(6, 1.0), "constant")[0]
+            x[k], v[k] = s.x[0], s.v[0]
+        runs[name] = (e, x, v)
+        assert e[-1] == 0.01 and s.x[0] == g.sat_end[0] and s.v[0] == 0.0  # parked on the limit, no wind-up
+    e, x, v = runs["capped"]
+    v_free = 1.0 / 65.0  # the steady rate eps / B, three times the cap
+    assert np.all(np.abs(v) <= cap) and np.any(v == cap)
+    dx = np.diff(x)
+    assert np.all(dx <= cap * LAMBDA_S * (1 + 1e-12))
+    at_cap = v[1:] == cap
+    np.testing.assert_allclose(dx[at_cap], cap * LAMBDA_S, rtol=1e-12)
+    jerk = {name: np.abs(np.diff(r[0], 3)).max() / LAMBDA_S**3 for name, r in runs.items()}
+    assert jerk["capped"] < 2.0 * (cap / v_free) ** 3 * jerk["free"], jerk
 
 
 def _closed_loop_radius(sigma, B, k_e, corner_hz=None):

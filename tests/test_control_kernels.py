@@ -488,10 +488,10 @@ def test_a_feasible_target_passes_through_exactly():
         assert np.abs(jerk_fd).max() <= J * (1 + 1e-9) and np.abs(acc_fd).max() <= A * (1 + 1e-9)
 
 
-@pytest.mark.parametrize("factor", [1.0, None])
+@pytest.mark.parametrize("factor", [50.0, None])
 def test_interpolate_counts_limited_axes_and_keeps_the_command_state(ctrl, factor):
-    ctrl.set_jerk_factor(factor or ctrl.cell.safety.command_jerk_factor)
-    assert np.array_equal(ctrl.jerk_cmd_max, ctrl.jerk_max * (factor or ctrl.cell.safety.command_jerk_factor))
+    ctrl.set_jerk_factor(factor or ctrl.cell.control.interpolation_jerk_factor)
+    assert np.array_equal(ctrl.jerk_cmd_max, ctrl.jerk_max * (factor or ctrl.cell.control.interpolation_jerk_factor))
     s = ctrl.new_state()
     ctrl.interpolate(s)  # target = start: passed through
     assert s.limited_axes == 0 and np.array_equal(s.q_cmd, ctrl.q_plan[0])
@@ -510,7 +510,7 @@ def test_interpolate_counts_limited_axes_and_keeps_the_command_state(ctrl, facto
         a_prev, v_prev = acc, v
     assert np.array_equal(np.delete(s.q_cmd, 3), np.delete(q0, 3))
     assert s.q_cmd[3] == s.q_target[3] and s.limited_axes == 0
-    ctrl.set_jerk_factor(ctrl.cell.safety.command_jerk_factor)  # the default, for the module's other tests
+    ctrl.set_jerk_factor(ctrl.cell.control.interpolation_jerk_factor)  # the default, for the module's other tests
 
 
 def test_a_far_goal_falls_back_to_the_analytic_ik(ctrl):
@@ -559,4 +559,4 @@ def test_a_substituted_command_is_continued_from_its_own_acceleration(ctrl):
         acc = ((s.q_cmd - q_sub) / ctrl.period_s - v_sub) / ctrl.period_s
         assert np.all(np.abs(acc - a_given) <= ctrl.jerk_max * ctrl.period_s * (1 + 1e-9))
     finally:
-        ctrl.set_jerk_factor(ctrl.cell.safety.command_jerk_factor)
+        ctrl.set_jerk_factor(ctrl.cell.control.interpolation_jerk_factor)

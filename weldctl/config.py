@@ -197,6 +197,9 @@ class Loop:
     max_correction: tuple[float, ...] = vec(6, 0.0, 1.0, default=(0.01, 0.01, 0.01, 0.05, 0.05, 0.05),
                                             unit="m or rad")
     max_integral: tuple[float, ...] = vec(6, 0.0, 1e4, default=(50.0, 50.0, 50.0, 5.0, 5.0, 5.0), unit="N or N m")
+    max_correction_speed: tuple[float, ...] = vec(6, 0.0, 10.0, default=(0.01, 0.01, 0.01, 0.1, 0.1, 0.1),
+                                                  unit="m/s or rad/s",
+                                                  help="clamp on the correction's rate (see impedance.py)")
 
     def check(self, ctx: Context, path: str) -> None:
         for i, (m, b) in enumerate(zip(self.M, self.B, strict=True)):
@@ -220,6 +223,8 @@ class Control:
     grasp_compliance_m_n: tuple[float, ...] = vec(3, 0.0, 0.01, default=(0.0, 0.0, 0.0), unit="m/N",
                                                   help="robot 1's gripper + sensor compliance, TCP axes")
     engage_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")
+    interpolation_jerk_factor: float = num(1.0, 1000.0, default=1.0,
+                                           help="the interpolator's jerk limit as a multiple of jerk_max_rad_s3")
     engage_settle_s: float = num(0.0, 10.0, default=0.5, unit="s",
                                  help="held at the full internal force after the ramp, before the torch starts")
     release_ramp_s: float = num(0.05, 30.0, default=1.0, unit="s")

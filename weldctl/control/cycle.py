@@ -47,7 +47,8 @@ def loop_gains(cell: Cell) -> CoordinationGains:
 
     def g(loop, where):
         return ImpedanceGains(M=loop.M, B=loop.B, sigma=loop.sigma, lambda_s=c.lambda_s,
-                              max_correction=loop.max_correction, max_integral=loop.max_integral, where=where)
+                              max_correction=loop.max_correction, max_integral=loop.max_integral, where=where,
+                              max_correction_speed=loop.max_correction_speed)
 
     return CoordinationGains(outer=g(c.outer, "control.outer"), inner=g(c.inner, "control.inner"))
 
@@ -256,18 +257,20 @@ class Controller:
         self.wrench_filter = lowpass_coefficients(c.wrench_filter_hz, self.period_s, "control.wrench_filter_hz")
         self.deflection_filter = lowpass_coefficients(c.deflection_filter_hz, self.period_s,
                                                       "control.deflection_filter_hz")
-        # The interpolator's jerk limit: jerk_factor x the robots' jerk_max, by default the command monitor's
-        # (safety.command_jerk_factor). The weld's targets themselves are jerk-feasible at the robots' own limit
+        # The interpolator's jerk limit: jerk_factor x the robots' jerk_max, by default
+        # control.interpolation_jerk_factor = 1 (their own limit; the command monitor allows
+        # safety.command_jerk_factor). The weld's targets themselves are jerk-feasible at the robots' own limit
         # (factor 1): what feeds them is smooth (the filtered wrenches and deflection above, the loops' C2 soft
         # clamp, impedance.soft_saturate, and the differential IK converged far below the jerk's resolution,
         # kernels.IK_CONVERGED), so through engage, weld and release they pass the guard unchanged with their
         # jerk at <= ~0.5 jerk_max (unfiltered, sensor noise put them above jerk_max on ~93 % of the cycles, up
-        # to ~10x on the welder). What still keeps the default off 1 is a fault: a sensor drifting at 200 N/s
-        # drives the loops into their correction clamp at ~0.26 m/s, the per-axis guard then limits the robots
-        # differently (their jerk limits differ) and the torch leaves the seam (2 mm, the torch monitor trips
-        # before the cross-check; tests/test_safety_lockstep.py). A Cartesian jerk limit on the corrections,
-        # the same for every robot, would close that. See kernels.interpolate_axis.
-        self.jerk_factor = float(cell.safety.command_jerk_factor if jerk_factor is None else jerk_factor)
+        # to ~10x on the welder). A fault kept the default at 50x until the loops' rate clamp
+        # (max_correction_speed, impedance.py): a drifting sensor drove the outer loop into its correction clamp
+        # at ~70 mm/s, braking it there put up to 10x jerk_max on the joints, the per-axis guard then limited
+        # the robots differently and the torch left the seam (2.3 mm: the torch monitor tripped before the
+        # sensor cross-check). At 10 mm/s the guard holds a few axes for a few cycles and the torch stays within
+        # 0.2 mm (tests/test_safety_lockstep.py). See kernels.interpolate_axis.
+        self.jerk_factor = float(cell.control.interpolation_jerk_factor if jerk_factor is None else jerk_factor)
         self.jerk_cmd_max = self.jerk_max * self.jerk_factor
         self._pack()
         # Compile (or load from numba's cache) every kernel now, never lazily inside the cycle.
@@ -341,7 +344,8 @@ class Controller:
             for off, arr in ((K.GAIN_A, g.a), (K.GAIN_ZOH, g.zoh_gain), (K.GAIN_SOB, g.sigma_over_B),
                              (K.GAIN_PHIMAX, g.phi_max), (K.GAIN_RIGID, g.rigid), (K.GAIN_B, g.B),
                              (K.GAIN_MAXC, g.max_correction), (K.GAIN_KNEE, g.sat_knee),
-                             (K.GAIN_END, g.sat_end), (K.GAIN_INVW, g.sat_inv_w)):
+                             (K.GAIN_END, g.sat_end), (K.GAIN_INVW, g.sat_inv_w),
+                             (K.GAIN_VMAX, g.max_correction_speed)):
                 C[at + off:at + off + 6] = arr
         C[K.C_LAMBDA] = self._gains.outer.lambda_s
 

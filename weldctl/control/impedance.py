@@ -74,7 +74,8 @@ class ImpedanceGains:
     """Immutable per-axis gains of one impedance loop; construction validates (raises ConfigError).
 
     M (kg or kg m^2), B (N s/m or N m s/rad), sigma (dimensionless, scalar or per axis), lambda_s (cycle, s),
-    max_correction (m or rad, clamp on |e|), max_integral (N or N m, clamp on |B Phi|). `where` is the config
+    max_correction (m or rad, clamp on |e|), max_integral (N or N m, clamp on |B Phi|), max_correction_speed
+    (m/s or rad/s, clamp on the rate v of the integrated correction; inf: none). `where` is the config
     key path used in error messages. Derived coefficients are precomputed so the step does no divisions.
     """
 
@@ -85,6 +86,7 @@ class ImpedanceGains:
     max_correction: np.ndarray
     max_integral: np.ndarray
     where: str = "impedance"
+    max_correction_speed: np.ndarray | float = np.inf
     # derived, filled in __post_init__
     a: np.ndarray = field(init=False, repr=False)
     zoh_gain: np.ndarray = field(init=False, repr=False)
@@ -98,7 +100,7 @@ class ImpedanceGains:
     def __post_init__(self) -> None:
         w = self.where
         set_ = lambda k, v: object.__setattr__(self, k, v)
-        for name in ("M", "B", "sigma", "max_correction", "max_integral"):
+        for name in ("M", "B", "sigma", "max_correction", "max_integral", "max_correction_speed"):
             set_(name, _axes(getattr(self, name), name, w))
         set_("lambda_s", float(self.lambda_s))
         self.validate()
@@ -133,7 +135,7 @@ class ImpedanceGains:
             for i, x in enumerate(arr):
                 if not (math.isfinite(x) and x >= 0.0):
                     raise ConfigError(f"{w}.{name}[{i}] = {x} must be finite and >= 0")
-        for name in ("max_correction", "max_integral"):
+        for name in ("max_correction", "max_integral", "max_correction_speed"):
             arr = getattr(self, name)
             for i, x in enumerate(arr):
                 if not x > 0.0:
@@ -185,10 +187,15 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     runs SPEC 6; "constant" is the same law with sigma = 0 and no integral term (Phi held at 0); "none" is
     pure position control (the whole state is zeroed, e = 0). While contact_ok is False, Phi is frozen and
     the stored error is dropped, so the lost-contact error never enters the integral. |B Phi| is clamped to
-    max_integral; |e| is softly clamped to max_correction (soft_saturate of the integrated x, which is
-    hard-clamped, its rate v zeroed, where the soft clamp is flat: no wind-up). No I/O; the soft clamp's
-    numpy form allocates (the cycle runs kernels._impedance). `mode` is validated (ConfigError) before any
-    update.
+    max_integral; |v| to max_correction_speed; |e| is softly clamped to max_correction (soft_saturate of the
+    integrated x, which is hard-clamped, its rate v zeroed, where the soft clamp is flat: no wind-up).
+    Why the rate clamp: the soft clamp brakes the correction from its rate v to rest within the knee's width
+    w, so the correction's jerk there is ~6 v^3 / w^2. A drifting sensor (40 N/s) drove the outer loop at
+    ~70 mm/s into its 10 mm clamp (w = 4 mm): 250-460 m/s^3 on the object (third differences), up to 10x
+    the robots' joint jerk limits for eight cycles; at 10 mm/s it is (1/7)^3 of that. In the paper weld the
+    corrections move at a few mm/s at most, so the clamp changes the figures by under 1 %
+    (tests/test_lockstep.py). No I/O; the soft clamp's numpy form allocates (the cycle runs
+    kernels._impedance). `mode` is validated (ConfigError) before any update.
     """
     s = state
     g = gains
@@ -211,6 +218,7 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     tmp *= g.zoh_gain
     s.v *= g.a
     s.v += tmp
+    np.clip(s.v, -g.max_correction_speed, g.max_correction_speed, out=s.v)
     np.multiply(s.v, g.lambda_s, out=tmp)
     s.x += tmp
     np.abs(s.x, out=tmp)

@@ -65,8 +65,9 @@ C_P_GRASP = _c.add(6)
 C_W = _c.add(72)            # grasp matrix W (6x12)
 C_WD = _c.add(72)           # W_dagger (12x6)
 C_VS = _c.add(72)           # V# (6x12)
-C_GAIN = _c.add(120)        # loop l (0 outer, 1 inner), GAIN_STRIDE l: a, zoh, sigma/B, phi_max, rigid, B,
-#                             max_correction, and the soft saturation's knee, end and 1/(end - knee) (impedance.py)
+C_GAIN = _c.add(132)        # loop l (0 outer, 1 inner), GAIN_STRIDE l: a, zoh, sigma/B, phi_max, rigid, B,
+#                             max_correction, the soft saturation's knee, end and 1/(end - knee), and the rate
+#                             limit max_correction_speed (impedance.py)
 C_LAMBDA = _c.add(1)
 C_T_TCP_OBJ = _c.add(32)    # robot 1 and 2 TCP in m
 C_COMPLIANCE = _c.add(3)
@@ -82,9 +83,9 @@ C_T_OBJ_TCP1 = _c.add(16)
 C_WF = _c.add(2)            # the wrench filter (one bilinear first-order stage): pole p, input gain g
 C_DF = _c.add(2)            # the grasp-deflection filter (two such stages in cascade): p, g
 C_SIZE = _c.size
-GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW = (
-    6 * i for i in range(10))
-GAIN_STRIDE = 60
+GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW, \
+    GAIN_VMAX = (6 * i for i in range(11))
+GAIN_STRIDE = 66
 
 # ---------------------------------------------------------------------------------------- plan P (rows)
 _p = _Layout()
@@ -458,6 +459,8 @@ def _impedance(C, S, loop, eps_at, mode, contact_ok):
         eps = S[eps_at + a]
         u = (C[g + GAIN_B + a] * phi + eps) * C[g + GAIN_ZOH + a]
         v = S[st + LOOP_V + a] * C[g + GAIN_A + a] + u
+        vmax = C[g + GAIN_VMAX + a]
+        v = min(max(v, -vmax), vmax)
         x = S[st + LOOP_X + a] + v * lam
         end = C[g + GAIN_END + a]
         if abs(x) > end:
