@@ -175,3 +175,17 @@ def test_batch_bus_sends_python_cans_bytes_in_one_write_and_parses_like_python_c
     finally:
         bus.shutdown()
         server.close()
+
+
+def test_bench_io_times_the_cycle_io_against_a_sim_cell_process(capsys):
+    """`weldctl bench io` end to end (sim-cell in another process, the real drivers over loopback): the issue's
+    keys, io (the cycle's own I/O) inside the round trip, every drive enabled, counts of the timed cycles only."""
+    assert main(["bench", "io", "--json", "--cycles", "60", "--warmup-cycles", "20", "--fifo-priority", "0"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for key in ("io_us_p50", "io_us_p99", "io_us_max", "round_trip_us_p50", "round_trip_us_p99"):
+        assert math.isfinite(r[key]) and r[key] > 0.0, key
+    assert r["io_us_p50"] <= r["io_us_p99"] <= r["io_us_max"]
+    assert r["io_us_p50"] <= r["round_trip_us_p50"]
+    assert r["cycles"] == 60 and r["warmup_cycles"] == 20 and 0 <= r["incomplete_cycles"] <= 60
+    assert r["drives_enabled"] == 18 and r["exit_code"] == 0
+    assert r["placement"]["fifo_priority"] == 0 and r["placement"]["bench_cpu"] is None

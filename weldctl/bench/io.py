@@ -41,6 +41,10 @@ from weldctl.paths import DEFAULT_CELL
 WAIT_MAX_S = 0.0035  # give up waiting for a cycle's TPDOs after this (it is then counted incomplete)
 POLL_SLEEP_S = 0.0001  # between non-blocking reads: a busy spin would take the CPU the simulated cell needs
 READY_TIMEOUT_S = 60.0
+# Cycles run untimed first (as `bench cycle` does): in the first ~1.5 s after the drives are enabled half of a
+# run's slowest 1 % of cycles fell (buffers and code paths touched for the first time, the simulated cell
+# settling into its schedule); the figures are the steady state the daemon runs in for hours.
+WARMUP_CYCLES = 300
 
 
 def start_sim_cell(config: str | Path, workdir: str | Path, extra_args: tuple[str, ...] = (),
@@ -174,8 +178,10 @@ def _proc_cpu_s(pid: int) -> float | None:
         return None
 
 
-def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=None) -> dict:
-    """Run `cycles` I/O cycles on the cell's period; return figures in µs and counts.
+def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=None,
+            warmup_cycles: int = WARMUP_CYCLES) -> dict:
+    """Run warmup_cycles untimed, then `cycles` timed I/O cycles, on the cell's period; return figures in µs and
+    counts (of the timed cycles).
 
     wait: "select" waits for the answers in select() on the groups' sockets, "sleep" polls every
     POLL_SLEEP_S (also the fallback when a group has no socket). gc_budget: a GcBudget already warmed up
@@ -207,8 +213,12 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
         gcb = GcBudget()
         gcb.warm_up_done()  # as the daemon does: no automatic full collection inside a cycle
     sched.start()
+    overruns0 = missed0 = 0
     try:
-        for k in range(cycles):
+        for k in range(-warmup_cycles, cycles):
+            if k == 0:
+                overruns0, missed0 = sched.overruns, sched.missed_deadlines
+                incomplete, no_sample = 0, [0, 0]
             sched.wait_next()
             gcb.step()
             t0 = pc()
@@ -236,8 +246,9 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
                     time.sleep(POLL_SLEEP_S)
             if not fresh:
                 incomplete += 1
-            io_ns[k] = t1 - t0
-            rt_ns[k] = t2 - t0
+            if k >= 0:
+                io_ns[k] = t1 - t0
+                rt_ns[k] = t2 - t0
     finally:
         if gc_budget is None:
             gcb.restore()
@@ -250,13 +261,14 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
         "round_trip_us_p50": float(np.percentile(rt_us, 50)), "round_trip_us_p99": float(np.percentile(rt_us, 99)),
         "round_trip_us_max": float(rt_us.max()),
         "incomplete_cycles": incomplete, "sensor_reads_without_sample": no_sample,
-        "scheduler_overruns": sched.overruns, "scheduler_missed_deadlines": sched.missed_deadlines,
+        "warmup_cycles": warmup_cycles, "scheduler_overruns": sched.overruns - overruns0,
+        "scheduler_missed_deadlines": sched.missed_deadlines - missed0,
         "drives_enabled": int(sum(int((g.read().state == 4).sum()) for g in groups)),
     }
 
 
 def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL, wait: str = "select",
-              fifo_priority: int = DEMO_FIFO_PRIORITY) -> dict:
+              fifo_priority: int = DEMO_FIFO_PRIORITY, warmup_cycles: int = WARMUP_CYCLES) -> dict:
     """Start sim-cell, open the drivers, time the cycles, stop everything; the figures plus sim-cell's own.
 
     fifo_priority > 0: placed as `weldctl demo` places the daemon (module docstring), this process's
@@ -286,7 +298,8 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
                     # enough for the drives' watchdogs to stop them.
                     enable_groups(groups, cell.scheduler.period_s)
                     cpu0, wall0 = _proc_cpu_s(proc.pid), time.monotonic()
-                    result = time_io(cell, sensors, groups, cycles, wait=wait, gc_budget=gcb)
+                    result = time_io(cell, sensors, groups, cycles, wait=wait, gc_budget=gcb,
+                                     warmup_cycles=warmup_cycles)
                     cpu1, wall1 = _proc_cpu_s(proc.pid), time.monotonic()
                 finally:
                     gcb.restore()
@@ -339,6 +352,8 @@ def _state_counts(status: dict) -> dict[str, int]:
 def register(subparsers) -> None:
     parser = subparsers.add_parser("io", help="I/O path round trip (2 sensors, 18 axes) against sim-cell")
     parser.add_argument("--cycles", type=int, default=2000, help="cycles to time (default 2000)")
+    parser.add_argument("--warmup-cycles", type=int, default=WARMUP_CYCLES,
+                        help="untimed cycles first (default %(default)s)")
     parser.add_argument("--config", default=str(DEFAULT_CELL), help="cell TOML to copy (default: %(default)s)")
     parser.add_argument("--tcp-tune", action="store_true",
                         help="socketcand buses with TCP_NODELAY/TCP_QUICKACK on the client side")
@@ -358,13 +373,16 @@ def run(args) -> int:
         raise WeldctlError(f"--cycles = {args.cycles} must be at least 1")
     if args.fifo_priority < 0:
         raise WeldctlError(f"--fifo-priority = {args.fifo_priority} must be 0 (none) or a SCHED_FIFO priority")
+    if args.warmup_cycles < 0:
+        raise WeldctlError(f"--warmup-cycles = {args.warmup_cycles} must not be negative")
     r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config, wait=args.wait,
-                  fifo_priority=args.fifo_priority)
+                  fifo_priority=args.fifo_priority, warmup_cycles=args.warmup_cycles)
     if args.json:
         print(json.dumps(r))
         return 0
     sc = r["sim_cell"]
-    print(f"bench io: {r['cycles']} cycles of {r['period_s'] * 1e3:g} ms, 2 F/T sensors + 18 axes on 3 socketcand "
+    print(f"bench io: {r['cycles']} cycles of {r['period_s'] * 1e3:g} ms (after {r['warmup_cycles']} untimed), "
+          f"2 F/T sensors + 18 axes on 3 socketcand "
           f"buses (tcp_tune {r['tcp_tune']}, wait {r['wait']}), {r['machine']['cpus']} CPUs, "
           f"load {r['machine']['loadavg'][0]:.2f}")
     pl = r["placement"]
