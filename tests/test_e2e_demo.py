@@ -36,6 +36,8 @@ def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(work_di
     s = json.loads(res.stdout.strip().splitlines()[-1])
     assert res.returncode == 0 and s["completed"], res.stderr[-2000:]
     assert s["exit_codes"] == {"daemon": 0, "sim_cell": 0}
+    # The daemon with the real drivers compiled (or loaded from numba's cache) nothing once its loop ran.
+    assert s["numba_signatures_added_in_loop"] == 0
     assert s["rms_internal_force_error_n"] < 0.5 and s["max_torch_error_m"] < 0.5e-3  # the plant's truth
     for c in s["calibration"]:  # calibrate-ft through the daemon found the simulated 0.8 kg gripper
         assert abs(c["mass_kg"] - 0.8) < 0.008 and abs(c["com_s"][2] - 0.08) < 1e-3

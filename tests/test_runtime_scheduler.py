@@ -357,3 +357,19 @@ def test_bench_latency_cli_reports_what_was_in_effect_and_restores_it(capsys):
     assert (after["policy"], after["cpus"], after["timer_slack_ns"]) == (before["policy"], before["cpus"],
                                                                          before["timer_slack_ns"])
     assert main(["bench", "latency", "--seconds", "0"]) == 1
+
+
+def test_numba_signatures_counts_what_the_weldctl_kernels_hold():
+    """The daemon's stall detector: the count grows by one when a weldctl kernel meets a new argument type."""
+    import numpy as np
+
+    from weldctl.runtime import safety
+    from weldctl.runtime.stats import numba_signatures
+
+    safety.warm_up()
+    before = numba_signatures()
+    assert before >= 1
+    out = np.zeros(18, dtype=np.float32)  # a dtype the daemon never passes: one more signature
+    safety.sent_reference_kernel(np.zeros((8, 18), np.float32), 0, np.ones(18, np.int64), np.zeros(18, np.int64), 3,
+                                 out)
+    assert numba_signatures() == before + 1

@@ -274,6 +274,8 @@ def run(args) -> int:
                                                                 "max_torch_error_m") if ls[k]},
             "overruns": stats["overruns"],
             "ipc_max_us": stats["ipc_max_us"], "ipc_max_cycle": stats["ipc_max_cycle"],  # the slowest IPC slot
+            # numba signatures compiled or loaded from the cache after the loop began (each a stalled cycle): 0
+            "numba_signatures_added_in_loop": stats["numba_signatures_added_in_loop"],
             "compute_us_p50": c["p50_us"], "compute_us_p99": c["p99_us"], "compute_us_p999": c["p999_us"],
             "compute_us_max": c["max_us"],
             "lateness_us_p50": lat["p50_us"], "lateness_us_p99": lat["p99_us"], "lateness_us_max": lat["max_us"],
@@ -307,6 +309,7 @@ def run(args) -> int:
                 st = client.call("stats")
             summary["stats_at_failure"] = {"lateness_us": st["lateness"], "compute_us": st["compute"],
                                            "ipc_max_us": st["ipc_max_us"], "ipc_max_cycle": st["ipc_max_cycle"],
+                                           "numba_signatures_added_in_loop": st["numba_signatures_added_in_loop"],
                                            "stage_max_us": {k: v["max_us"] for k, v in st["stages"].items()}}
             print(f"weldctl demo: daemon loop at failure: {json.dumps(summary['stats_at_failure'])}", file=sys.stderr)
         except (WeldctlError, OSError, KeyError):

@@ -38,6 +38,7 @@ from weldctl.runtime.stats import (
     UPDATE,
     WRITE,
     CycleStats,
+    numba_signatures,
 )
 
 STATES = ("disabled", "enabling", "enabled", "calibrating", "moving", "ready", "engaging", "welding", "releasing",
@@ -147,6 +148,7 @@ class Daemon:
         self._h_ext, self._h_int = np.zeros(6), np.zeros(6)
         self._h_E, self._h_I = np.zeros(12), np.zeros(12)
         self.overruns_seen = 0
+        self.numba_signatures_at_start: int | None = None  # set by run_forever before the first cycle
         self.stop_category = 2
         self.settle_cycles = 0
         self.stop_started_cycle = -1
@@ -220,8 +222,11 @@ class Daemon:
         if cmd == "status":
             return self.status()
         if cmd == "stats":
+            added = None if self.numba_signatures_at_start is None else \
+                numba_signatures() - self.numba_signatures_at_start
             return {**self.stats.snapshot(), "overruns": self.overruns,
-                    "ipc_max_us": self.ipc_max_ns / 1e3, "ipc_max_cycle": self.ipc_max_cycle}
+                    "ipc_max_us": self.ipc_max_ns / 1e3, "ipc_max_cycle": self.ipc_max_cycle,
+                    "numba_signatures_added_in_loop": added}
         if cmd == "record":
             return self.record_command(args or {})
         if cmd == "set":
@@ -789,6 +794,9 @@ def run_forever(daemon: Daemon, scheduler, server=None, notifier=None, max_cycle
 
     gc_budget = GcBudget()
     budget = daemon.cell.scheduler.ipc_budget_s
+    # Every kernel is compiled (or loaded from numba's cache) by now; `stats` reports any signature added later,
+    # each one a cycle that stood still for the compiler or the cache.
+    daemon.numba_signatures_at_start = numba_signatures()
     gc_budget.warm_up_done()
     scheduler.start()
     try:

@@ -177,3 +177,23 @@ class CycleStats:
             "compute": self.compute.summary_us(),
             "stages": {name: h.summary_us() for name, h in zip(self.stages, self.stage, strict=True)},
         }
+
+
+def numba_signatures() -> int:
+    """How many compiled signatures the numba kernels of every loaded weldctl module hold (compiled here or loaded
+    from the on-disk cache: both take milliseconds to seconds, so the count must not grow once the loop runs; the
+    daemon reports the growth in `stats`). Not real-time safe (walks the modules, ~0.1-0.3 ms)."""
+    import sys
+
+    try:
+        from numba.core.registry import CPUDispatcher
+    except ImportError:
+        return 0
+    n = 0
+    for name, module in list(sys.modules.items()):
+        if module is None or not name.startswith("weldctl"):
+            continue
+        for value in list(vars(module).values()):
+            if isinstance(value, CPUDispatcher):
+                n += len(value.signatures)
+    return n
