@@ -122,19 +122,6 @@ def _digitpart(buf, i, b):
     return i, n
 
 
-@numba.njit(cache=True)
-def _lower_eq(buf, a, b, word):
-    if b - a != len(word):
-        return False
-    for k in range(b - a):
-        c = buf[a + k]
-        if 0x41 <= c <= 0x5A:
-            c += 0x20
-        if c != word[k]:
-            return False
-    return True
-
-
 _INF = np.frombuffer(b"inf", dtype=np.uint8)
 _INFINITY = np.frombuffer(b"infinity", dtype=np.uint8)
 _NAN = np.frombuffer(b"nan", dtype=np.uint8)
@@ -149,7 +136,7 @@ def is_float(buf, a, b):
         i += 1
     if i >= b:
         return False
-    if _lower_eq(buf, i, b, _INF) or _lower_eq(buf, i, b, _INFINITY) or _lower_eq(buf, i, b, _NAN):
+    if _eq(buf, i, b, _INF, True) or _eq(buf, i, b, _INFINITY, True) or _eq(buf, i, b, _NAN, True):
         return True
     i, n_int = _digitpart(buf, i, b)
     n_frac = 0
@@ -184,11 +171,15 @@ _FRAME_PREFIX = np.frombuffer(b"< frame ", dtype=np.uint8)
 
 
 @numba.njit(cache=True)
-def _eq(buf, a, b, word):
+def _eq(buf, a, b, word, fold_case=False):
+    """buf[a:b] == word (lower-case ASCII); fold_case: upper-case letters in buf match too."""
     if b - a != len(word):
         return False
     for k in range(b - a):
-        if buf[a + k] != word[k]:
+        c = buf[a + k]
+        if fold_case and 0x41 <= c <= 0x5A:
+            c += 0x20
+        if c != word[k]:
             return False
     return True
 

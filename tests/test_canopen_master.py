@@ -106,6 +106,27 @@ def test_boot_transcript_exact(cell2):
     g.close()  # idempotent
 
 
+# One cycle's RPDOs (controlword, target at 1000 counts/rad as group() and the socketcand test set it) and the SYNC,
+# for the command _send_one_cycle writes: the transcript the virtual bus and the socketcand wire must both show.
+ONE_CYCLE_FRAMES = [
+    (0x201, bytes.fromhex("0f0001000000")), (0x202, bytes.fromhex("0f00feffffff")),
+    (0x203, bytes.fromhex("0f00f4010000")), (0x204, bytes.fromhex("0f0018fcffff")),
+    (0x205, bytes.fromhex("0f00d0070000")), (0x206, bytes.fromhex("0f0100000000")),
+    (0x080, b""),
+]
+
+
+def _send_one_cycle(g):
+    """Write one command to the six axes of group g, sync, and give the frames 50 ms to arrive; the command."""
+    cmd = AxisCommand.zeros(6)
+    cmd.pos_cmd_rad[:] = [0.001, -0.002, 0.5, -1.0, 2.0, 0.0]
+    cmd.controlword[:] = [0x0F, 0x0F, 0x0F, 0x0F, 0x0F, 0x10F]
+    g.write(cmd)
+    g.sync()
+    time.sleep(0.05)
+    return cmd
+
+
 def test_cycle_transcript_six_drives_and_ramp_following():
     cell = VirtualCell(range(1, 7))
     try:
@@ -114,19 +135,9 @@ def test_cycle_transcript_six_drives_and_ramp_following():
         g.enable(timeout_s=3.0)
         assert (g.fb.state == DriveState.OPERATION_ENABLED).all()
         cell.recorded()
-        cmd = AxisCommand.zeros(6)
-        cmd.pos_cmd_rad[:] = [0.001, -0.002, 0.5, -1.0, 2.0, 0.0]
-        cmd.controlword[:] = [0x0F, 0x0F, 0x0F, 0x0F, 0x0F, 0x10F]
-        g.write(cmd)
-        g.sync()
-        time.sleep(0.05)
+        cmd = _send_one_cycle(g)
         sent = [f for f in cell.recorded() if f[0] in MASTER_IDS]
-        assert sent == [
-            (0x201, bytes.fromhex("0f0001000000")), (0x202, bytes.fromhex("0f00feffffff")),
-            (0x203, bytes.fromhex("0f00f4010000")), (0x204, bytes.fromhex("0f0018fcffff")),
-            (0x205, bytes.fromhex("0f00d0070000")), (0x206, bytes.fromhex("0f0100000000")),
-            (0x080, b""),
-        ]
+        assert sent == ONE_CYCLE_FRAMES
         # 50 cycles of a ramp: feedback follows with the second-order lag plus one cycle.
         v = 0.4  # rad/s
         for k in range(50):
@@ -687,16 +698,8 @@ def test_socketcand_wire_bytes_of_boot_and_one_cycle_are_python_cans():
         g.enable(timeout_s=3.0)
         time.sleep(0.02)
         proxy.take()
-        cmd = AxisCommand.zeros(6)
-        cmd.pos_cmd_rad[:] = [0.001, -0.002, 0.5, -1.0, 2.0, 0.0]
-        cmd.controlword[:] = [0x0F, 0x0F, 0x0F, 0x0F, 0x0F, 0x10F]
-        g.write(cmd)
-        g.sync()
-        time.sleep(0.05)
-        cycle = _pycan_text([
-            (0x201, bytes.fromhex("0f0001000000")), (0x202, bytes.fromhex("0f00feffffff")),
-            (0x203, bytes.fromhex("0f00f4010000")), (0x204, bytes.fromhex("0f0018fcffff")),
-            (0x205, bytes.fromhex("0f00d0070000")), (0x206, bytes.fromhex("0f0100000000")), (0x080, b"")])
+        _send_one_cycle(g)
+        cycle = _pycan_text(ONE_CYCLE_FRAMES)
         assert proxy.take() in (cycle, cycle + _pycan_text([(0x77F, b"\x05")]))
         fb = g.read()
         assert (fb.state == DriveState.OPERATION_ENABLED).all() and g.counters["rx_malformed"] == 0
