@@ -2,13 +2,22 @@
 
 Declared as `numba.types.ExternalFunction`: the symbol is resolved by name when the compiled code is loaded, so
 kernels that call these can be cached on disk (`njit(cache=True)`); a ctypes function pointer would bake this
-process's address into the cache. Linux/glibc (x86_64 and aarch64): `__errno_location` is glibc's errno accessor.
+process's address into the cache. Linux only (`__errno_location` is glibc's accessor of errno; musl has it too).
 The constants are Linux's (<sys/socket.h>, <asm-generic/errno-base.h>).
 """
 
 from __future__ import annotations
 
+import sys
+
 from numba import types
+
+from weldctl.errors import DriverError
+
+if not sys.platform.startswith("linux"):
+    # The constants and the errno accessor below are Linux's; elsewhere they would compile and then misbehave.
+    raise DriverError(f"weldctl's compiled socket I/O needs Linux (this is {sys.platform}): MSG_DONTWAIT, EAGAIN "
+                      "and __errno_location differ elsewhere")
 
 MSG_DONTWAIT = 0x40
 EAGAIN = 11  # == EWOULDBLOCK on Linux
