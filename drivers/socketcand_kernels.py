@@ -185,32 +185,32 @@ def _eq(buf, a, b, word, fold_case=False):
 
 
 @numba.njit(cache=True)
+def _digits_end(buf, p, stop, hex_digits):
+    """The first index in [p, stop) that is not a hex digit (hex_digits) or not a decimal digit, else stop."""
+    while p < stop and ((_hexval(buf[p]) >= 0) if hex_digits else (0x30 <= buf[p] <= 0x39)):
+        p += 1
+    return p
+
+
+@numba.njit(cache=True)
 def _matches_frame_re(buf, start, stop):
     """buf[start:stop + 1] is `< frame ([0-9A-Fa-f]{1,8}) ([0-9]+\\.[0-9]+) ((?:[0-9A-Fa-f]{2})*) >` in full."""
     p = start + len(_FRAME_PREFIX)
     if p > stop or not _eq(buf, start, p, _FRAME_PREFIX):
         return False
-    q = p
-    while q < stop and _hexval(buf[q]) >= 0:
-        q += 1
+    q = _digits_end(buf, p, stop, True)  # the id
     if not 1 <= q - p <= 8 or buf[q] != _SP:
         return False
     p = q + 1
-    q = p
-    while q < stop and 0x30 <= buf[q] <= 0x39:
-        q += 1
+    q = _digits_end(buf, p, stop, False)  # seconds
     if q == p or buf[q] != _DOT:
         return False
     p = q + 1
-    q = p
-    while q < stop and 0x30 <= buf[q] <= 0x39:
-        q += 1
+    q = _digits_end(buf, p, stop, False)  # microseconds
     if q == p or buf[q] != _SP:
         return False
     p = q + 1
-    q = p
-    while q < stop and _hexval(buf[q]) >= 0:
-        q += 1
+    q = _digits_end(buf, p, stop, True)  # the data bytes
     return (q - p) % 2 == 0 and q + 2 == stop + 1 and buf[q] == _SP
 
 
