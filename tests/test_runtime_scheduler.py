@@ -364,12 +364,13 @@ def test_numba_signatures_counts_what_the_weldctl_kernels_hold():
     import numpy as np
 
     from weldctl.runtime import safety
-    from weldctl.runtime.stats import numba_signatures
+    from weldctl.runtime.stats import numba_dispatchers, numba_signatures
 
     safety.warm_up()
+    kernels = numba_dispatchers()  # as the daemon takes them before its loop
     before = numba_signatures()
-    assert before >= 1
+    assert before >= 1 and numba_signatures(kernels) == before
     out = np.zeros(18, dtype=np.float32)  # a dtype the daemon never passes: one more signature
     safety.sent_reference_kernel(np.zeros((8, 18), np.float32), 0, np.ones(18, np.int64), np.zeros(18, np.int64), 3,
                                  out)
-    assert numba_signatures() == before + 1
+    assert numba_signatures() == before + 1 and numba_signatures(kernels) == before + 1

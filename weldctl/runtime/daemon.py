@@ -38,6 +38,7 @@ from weldctl.runtime.stats import (
     UPDATE,
     WRITE,
     CycleStats,
+    numba_dispatchers,
     numba_signatures,
 )
 
@@ -149,6 +150,7 @@ class Daemon:
         self._h_E, self._h_I = np.zeros(12), np.zeros(12)
         self.overruns_seen = 0
         self.numba_signatures_at_start: int | None = None  # set by run_forever before the first cycle
+        self.numba_kernels: list = []  # the kernels it counts (taken once: walking the modules costs ~0.3 ms)
         self.stop_category = 2
         self.settle_cycles = 0
         self.stop_started_cycle = -1
@@ -223,7 +225,7 @@ class Daemon:
             return self.status()
         if cmd == "stats":
             added = None if self.numba_signatures_at_start is None else \
-                numba_signatures() - self.numba_signatures_at_start
+                numba_signatures(self.numba_kernels) - self.numba_signatures_at_start
             return {**self.stats.snapshot(), "overruns": self.overruns,
                     "ipc_max_us": self.ipc_max_ns / 1e3, "ipc_max_cycle": self.ipc_max_cycle,
                     "numba_signatures_added_in_loop": added}
@@ -796,7 +798,8 @@ def run_forever(daemon: Daemon, scheduler, server=None, notifier=None, max_cycle
     budget = daemon.cell.scheduler.ipc_budget_s
     # Every kernel is compiled (or loaded from numba's cache) by now; `stats` reports any signature added later,
     # each one a cycle that stood still for the compiler or the cache.
-    daemon.numba_signatures_at_start = numba_signatures()
+    daemon.numba_kernels = numba_dispatchers()
+    daemon.numba_signatures_at_start = numba_signatures(daemon.numba_kernels)
     gc_budget.warm_up_done()
     scheduler.start()
     try:

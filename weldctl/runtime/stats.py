@@ -179,21 +179,21 @@ class CycleStats:
         }
 
 
-def numba_signatures() -> int:
-    """How many compiled signatures the numba kernels of every loaded weldctl module hold (compiled here or loaded
-    from the on-disk cache: both take milliseconds to seconds, so the count must not grow once the loop runs; the
-    daemon reports the growth in `stats`). Not real-time safe (walks the modules, ~0.1-0.3 ms)."""
+def numba_dispatchers() -> list:
+    """Every numba kernel (CPUDispatcher) of the loaded weldctl modules. Not real-time safe (walks the modules,
+    ~0.3 ms): the daemon takes the list once before its loop and counts signatures on it (`numba_signatures`)."""
     import sys
 
     try:
         from numba.core.registry import CPUDispatcher
     except ImportError:
-        return 0
-    n = 0
-    for name, module in list(sys.modules.items()):
-        if module is None or not name.startswith("weldctl"):
-            continue
-        for value in list(vars(module).values()):
-            if isinstance(value, CPUDispatcher):
-                n += len(value.signatures)
-    return n
+        return []
+    return [value for name, module in list(sys.modules.items()) if module is not None and name.startswith("weldctl")
+            for value in list(vars(module).values()) if isinstance(value, CPUDispatcher)]
+
+
+def numba_signatures(dispatchers: list | None = None) -> int:
+    """How many compiled signatures the kernels hold (compiled here or loaded from the on-disk cache: both take
+    milliseconds to seconds, so the count must not grow once the loop runs; the daemon reports the growth in
+    `stats`). dispatchers: a list from numba_dispatchers() (a few microseconds), None to walk the modules now."""
+    return sum(len(d.signatures) for d in (numba_dispatchers() if dispatchers is None else dispatchers))
