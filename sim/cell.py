@@ -17,7 +17,9 @@ window) but its position loop is neutralised (servo bandwidth 0 Hz, damping 1: b
 emulator only extrapolates at constant velocity). Every tick the loop
 1. reads each drive's setpoint (`target_counts`): in OPERATION ENABLED the CSP target latched at the last
    SYNC, interpolated linearly over the interpolation period 0x60C2 from the SYNC's arrival like a real CSP
-   drive; in QUICK STOP ACTIVE / FAULT REACTION ACTIVE the drive's own stop ramp; in every other state the
+   drive (after a stall every latch of the backlog in turn, at its own instant: `_replay_latches`, with the
+   instants SocketcandServer rebuilds for a backlog merged into one TCP read); in QUICK STOP ACTIVE / FAULT
+   REACTION ACTIVE the drive's own stop ramp; in every other state the
    axis holds where it stands (q_cmd = the drive's reported position, the brake);
 2. steps the plant to the tick with those commands, ramped from the previous tick's (the plant's servo:
    `robots[r].drive.servo_bandwidth_hz`);
@@ -53,7 +55,7 @@ from weldctl.runtime.ipc import IpcServer
 from weldctl.runtime.scheduler import GcBudget
 from weldctl.scenario import Scenario
 
-from .drive import CiA402Drive, DriveBus, DriveConfig
+from .drive import LATCH_RING, CiA402Drive, DriveBus, DriveConfig
 from .ft_sensor import FAULT_KINDS, FtSensorEmulator
 from .plant import AXES_PER_ROBOT, CellPlant, PlantScenario
 from .socketcand import SocketcandServer
@@ -154,13 +156,15 @@ def cell_toml_with_ports(src: str | Path, out_dir: str | Path, can_port: int, se
 class _Axis:
     """One plant axis and the drive that reports it: scale, CSP interpolation state."""
 
-    __slots__ = ("j", "drive", "cpr", "channel", "ref_seen", "ip_from", "ip_to", "ip_t0", "ip_s", "cmd")
+    __slots__ = ("j", "drive", "cpr", "channel", "ref_seen", "ip_from", "ip_to", "ip_t0", "ip_s", "cmd",
+                 "latch_seen")
 
     def __init__(self, j: int, drive: CiA402Drive, cpr: float, channel: str, pos_counts: float):
         self.j, self.drive, self.cpr, self.channel = j, drive, cpr, channel
         self.ref_seen = self.ip_from = self.ip_to = self.cmd = pos_counts
         self.ip_t0 = 0.0
         self.ip_s = 0.005
+        self.latch_seen = drive.latch_count  # CiA402Drive.latch_count of the newest latch taken
 
 
 class SimCell:
@@ -437,15 +441,17 @@ class SimCell:
 
     # ------------------------------------------------------------------ drive <-> plant
     def _commands(self, now_s: float) -> np.ndarray:
+        """Every axis's CSP interpolation setpoint at now_s (plant time), as q_cmd (18,) in rad."""
         q_cmd = self._q_cmd
         for ax in self.axes:
             d = ax.drive
             state = d.state
             if state is DriveState.OPERATION_ENABLED:
+                if d.latch_count != ax.latch_seen:
+                    _replay_latches(ax, d, now_s)
                 ref = d.target_counts
-                if ref != ax.ref_seen:  # a new CSP target latched at SYNC: interpolate to it over 0x60C2
-                    # from the SYNC's arrival, not this tick: three buses whose SYNCs straddle a tick would
-                    # otherwise move 1 ms apart, and the grasps' relative error is the internal force.
+                if ref != ax.ref_seen and ax.latch_seen == d.latch_count:
+                    # A setpoint change that no SYNC latched (the hold where it stands on enable).
                     t_sync = d.last_sync_t_s
                     if not now_s - ax.ip_s <= t_sync <= now_s:
                         t_sync = now_s
@@ -460,6 +466,7 @@ class SimCell:
                 ax.cmd = d.target_counts if state in _TORQUE_RAMP_STATES else d.pos_counts
                 d.demand_counts = None
                 ax.ref_seen = ax.ip_from = ax.ip_to = ax.cmd
+                ax.latch_seen = d.latch_count
             q_cmd[ax.j] = ax.cmd / ax.cpr
         return q_cmd
 
@@ -710,6 +717,29 @@ class SimCell:
     @property
     def sensor_ports(self) -> list[int]:
         return [em.port for em in self.sensors]
+
+
+def _replay_latches(ax: _Axis, drive: CiA402Drive, now_s: float) -> None:
+    """Take the drive's CSP latches made since the axis last looked, in order, each interpolated to from its
+    own SYNC's instant (not this tick's: three buses whose SYNCs straddle a tick would otherwise move 1 ms
+    apart, and the grasps' relative error is the internal force). A latch after now_s (plant time, which
+    lags the SYNCs' stamps while a stall is caught up) waits for the chunk that reaches it, so the catch-up
+    passes through every cycle's target as the drive did instead of reaching the newest in one period."""
+    n = drive.latch_count
+    m = max(ax.latch_seen, n - LATCH_RING)
+    while m < n:
+        i = m % LATCH_RING
+        t_sync = drive.latch_t_s[i]
+        if t_sync > now_s:
+            break
+        ip_s = _interpolation_period_s(drive)
+        # Never before the ramp it ends nor more than a period back (a stamp from before a resync).
+        t_sync = max(t_sync, ax.ip_t0, now_s - ip_s)
+        ax.ip_from = _ramp_at(ax, t_sync)
+        ax.ref_seen = ax.ip_to = drive.latch_counts[i]
+        ax.ip_t0, ax.ip_s = t_sync, ip_s
+        m += 1
+    ax.latch_seen = m
 
 
 def _ramp_at(ax: _Axis, t_s: float) -> float:

@@ -72,6 +72,7 @@ _TRANSITION_MEMO: dict[tuple[DriveState, int], DriveState] = {}
 # Bumped whenever any drive changes what it listens to (PDO/SYNC COB-IDs, heartbeat consumer, frame loss)
 # or a drive is built: DriveBus rebuilds its per-COB-ID routing table when it sees a new value.
 _ROUTE_EPOCH = [0]
+LATCH_RING = 64  # CSP latches kept per drive: 320 ms at 5 ms, more than sim-cell's 250 ms backlog limit
 
 
 @dataclass
@@ -150,6 +151,13 @@ class CiA402Drive:
         self.counters = {"rx_frames": 0, "rx_malformed": 0, "rx_ignored": 0, "rx_lost": 0,
                          "tx_frames": 0, "tx_lost": 0, "sdo_requests": 0, "sdo_aborts": 0, "syncs": 0}
         self.emcy_log: list[tuple[float, int]] = []  # (time, error code) of every EMCY sent
+        # Every CSP target latched (SYNC-actuated 0x607A in OPERATION_ENABLED): its time and value, in a ring
+        # of LATCH_RING. A host that interpolates (sim-cell) replays them in order at their own instants: a
+        # backlog of SYNCs handled in one read after a stall of the host would otherwise show it only the
+        # newest, and it would reach that target 4 cycles' motion in one interpolation period.
+        self.latch_t_s = [0.0] * LATCH_RING
+        self.latch_counts = [0.0] * LATCH_RING
+        self.latch_count = 0  # latches ever made; never reset, so a host's "seen up to" stays comparable
         self._outbox: list[Frame] = []
         self._t: float | None = None  # None until powered on by the first call
         # The time of the last _advance that changed nothing it would re-check; see _advance.
@@ -797,6 +805,10 @@ class CiA402Drive:
             self._e_target.value = value
             if self.state is DriveState.OPERATION_ENABLED and self._e_mode.value == MODE_CSP:
                 self._ref = float(value)  # CSP: the new setpoint for the position loop
+                i = self.latch_count % LATCH_RING
+                self.latch_t_s[i] = now
+                self.latch_counts[i] = self._ref
+                self.latch_count += 1
         else:
             self.od[(index, sub)].value = value
             if 0x1000 <= index <= 0x1FFF:  # a communication object mapped into an RPDO
@@ -1005,6 +1017,12 @@ class DriveBus:
             if arb in syncs or 0x700 <= arb <= 0x77F:
                 for d in self.drives.values():
                     d.note_arrival(arb, now_s)
+
+    def sync_period_s(self) -> float:
+        """The SYNC producer's period as the drives were told it (0x1006, us; the largest on the bus), or 0.0
+        when none watches SYNC."""
+        entries = [getattr(d, "_e_cycle_us", None) for d in self.drives.values()]  # set at power-on
+        return max((e.value for e in entries if e is not None), default=0) * 1e-6
 
     def watched_patterns(self) -> tuple[bytes, ...]:
         """socketcand `< send ID ` prefixes of the frames note_arrivals acts on (SYNC COB-IDs, heartbeats)."""

@@ -39,7 +39,7 @@ _TIMESPEC = struct.Struct("qq")
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "channel", "raw", "raw_since", "spoke_raw", "held")
+    __slots__ = ("sock", "inbuf", "outbuf", "channel", "raw", "raw_since", "spoke_raw", "held", "last_sync_s")
 
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -50,6 +50,7 @@ class _Client:
         self.raw_since = 0.0
         self.spoke_raw = False
         self.held: list[bytes] = []
+        self.last_sync_s = 0.0  # when the newest SYNC from this client was handled (0.0: none yet)
 
     def gate_open(self, now: float) -> bool:
         """True once frames may flow: python-can's client compares its `< ok >` recv() exactly, so a
@@ -110,7 +111,8 @@ class SocketcandServer:
         self.port = self._listener.getsockname()[1]
         self._clients: list[_Client] = []
         self._fed: set[str] = set()  # channels that received frames since the last poll() stepped them
-        self.counters = {"clients": 0, "frames_in": 0, "frames_out": 0, "malformed": 0, "dropped_clients": 0}
+        self.counters = {"clients": 0, "frames_in": 0, "frames_out": 0, "malformed": 0, "dropped_clients": 0,
+                         "syncs_retimed": 0}
         self._closed = False
 
     def poll(self, now_s: float, timeout_s: float = 0.0, step_all: bool = True) -> None:
@@ -195,8 +197,15 @@ class SocketcandServer:
         # outcome per element is the same as taking them off the front one by one.
         pos = 0
         n = len(buf)
+        sync_at = sync_t = None
         if c.channel is not None:
-            self._note_arrivals(c, buf, now_s)
+            syncs = self._note_arrivals(c, buf, now_s)
+            if syncs:
+                if len(syncs) > 1:
+                    sync_at, sync_t = syncs, self._backlog_sync_times(c, len(syncs), now_s)
+                c.last_sync_s = now_s
+        k = 0
+        t_elem = now_s
         while True:
             start = buf.find(b"<", pos)
             if start < 0:
@@ -214,7 +223,11 @@ class SocketcandServer:
                 return
             element = bytes(buf[start + 1:end])
             pos = end + 1
-            self._command(c, element, now_s)
+            if sync_at is not None:  # a backlog: each cycle's frames at the instant of the SYNC that ends it
+                while k < len(sync_at) and sync_at[k] < start:
+                    k += 1
+                t_elem = sync_t[k] if k < len(sync_at) else now_s
+            self._command(c, element, t_elem)
             if c not in self._clients:
                 return
             if pos >= n:
@@ -227,7 +240,9 @@ class SocketcandServer:
         its first frames would otherwise run the watchdogs before the SYNC behind them is seen."""
         drive_bus = self.channels[c.channel]
         ids = []
-        for pattern in drive_bus.watched_patterns():  # `< send 080 `, `< send 7`: C-speed scans, no parsing
+        patterns = drive_bus.watched_patterns()
+        syncs = []  # buffer offsets of the SYNC elements: every pattern but the last (heartbeats) is a SYNC's
+        for p, pattern in enumerate(patterns):  # `< send 080 `, `< send 7`: C-speed scans, no parsing
             pos = buf.find(pattern)
             while pos >= 0:
                 head = buf[pos + 7:pos + 11]
@@ -236,9 +251,32 @@ class SocketcandServer:
                         ids.append(int(head[:3], 16))
                     except ValueError:
                         pass
+                    else:
+                        if p < len(patterns) - 1:
+                            syncs.append(pos)
                 pos = buf.find(pattern, pos + 7)
         if ids:
             drive_bus.note_arrivals(ids, now_s)
+        if len(syncs) > 1:
+            syncs.sort()
+        return syncs
+
+    def _backlog_sync_times(self, c: _Client, k: int, now_s: float) -> list[float]:
+        """When the k SYNCs of one read arrived. TCP merges a backlog into one segment with one stamp (the
+        newest's), and the elements carry no time; on a wire each would have come one SYNC period (the
+        drives' 0x1006) after the one before, and none before the client's previous SYNC. So the last is at
+        now_s and each earlier one a period before it, spread evenly after the previous SYNC where that is
+        later. Without a period (0x1006 = 0) all k are at now_s, as before."""
+        period_s = self.channels[c.channel].sync_period_s()
+        self.counters["syncs_retimed"] += k - 1
+        last = c.last_sync_s
+        out = []
+        for i in range(k):
+            t = now_s - (k - 1 - i) * period_s
+            if last > 0.0:
+                t = max(t, last + (i + 1) * (now_s - last) / k)
+            out.append(min(t, now_s))
+        return out
 
     def _command(self, c: _Client, element: bytes, now_s: float) -> None:
         if c.channel is not None and element[:6] == b" send ":

@@ -473,3 +473,62 @@ def test_backlog_note_keeps_sync_watchdog_quiet_after_a_host_stall():
         outcomes.append((r.d.state, 0x8100 in [c for _, c in r.d.emcy_log]))
     assert outcomes[0] == (S.OPERATION_ENABLED, False)
     assert outcomes[1][1] and outcomes[1][0] is not S.OPERATION_ENABLED
+
+
+def _cell_setpoints(stall, seed):
+    """The sim-cell's CSP interpolation setpoint of one axis at every 1 ms tick over 16 cycles of random
+    targets, the frames of cycles stall[0]..stall[1]-1 handed over only after the stall, each at its own
+    SYNC instant (as SocketcandServer times a backlog), and the stalled ticks then caught up in 5-tick chunks
+    (as SimCell does). Returns {tick time: setpoint}."""
+    import random
+    import types
+
+    import numpy as np
+
+    from weldctl.sim.cell import SimCell, _Axis
+
+    rng = random.Random(seed)
+    r = enabled_rig()
+    ax = _Axis(0, r.d, 1.0, "can0", r.d.pos_counts)
+    cell = types.SimpleNamespace(axes=[ax], _q_cmd=np.zeros(1))
+    period, tick = 0.005, 0.001
+    t0 = r.t + period
+    sync_t = [t0 + i * period + rng.uniform(0.0, 0.0004) for i in range(16)]  # SYNC jitter below a tick
+    targets = [rng.randint(-4000, 4000) for _ in sync_t]
+    ticks = [t0 + k * tick for k in range(1, 16 * 5 + 1)]
+    stall_end = sync_t[stall[1] - 1] + 0.0015 if stall else -1.0
+    out, given, chunk = {}, 0, []
+
+    def hand_over(until):
+        nonlocal given
+        while given < len(sync_t) and sync_t[given] <= until:
+            r.t = sync_t[given]
+            r.frame(0x201, struct.pack("<Hi", 0x0F, targets[given]))
+            r.frame(0x080, b"")
+            given += 1
+
+    for t in ticks:
+        if stall and stall_end > t >= sync_t[stall[0]]:
+            chunk.append(t)  # the host is stalled: frames wait in the socket, ticks are owed
+            continue
+        if chunk:
+            hand_over(t)
+            for k in range(4, len(chunk), 5):  # the owed ticks, in chunks of 5: the chunk's end is evaluated
+                out[chunk[k]] = SimCell._commands(cell, chunk[k])[0]
+            chunk = []
+        hand_over(t)
+        out[t] = SimCell._commands(cell, t)[0]
+    return out
+
+
+def test_a_backlog_of_sync_latches_is_caught_up_as_the_drive_interpolated_them():
+    """After a stall of the host, the drives' CSP latches are replayed at their own instants: every setpoint
+    the catch-up evaluates equals the one an on-time host had at that instant (taking only the newest latch
+    reached it four cycles' motion within one interpolation period)."""
+    for seed in range(20):
+        for stall in ((3, 7), (5, 6), (2, 12)):
+            on_time = _cell_setpoints(None, seed)
+            late = _cell_setpoints(stall, seed)
+            assert late.keys() < on_time.keys()  # the stalled ticks between chunk ends were never evaluated
+            worst = max(abs(late[t] - on_time[t]) for t in late)
+            assert worst < 1e-6, (seed, stall, worst)

@@ -340,3 +340,45 @@ def test_rx_timestamps_latch_a_sync_when_it_arrived_not_when_it_was_read(stamps)
         sock.close()
     finally:
         server.close()
+
+
+@pytest.mark.parametrize("previous_sync_ago_s", [None, 0.012])
+def test_a_backlog_of_cycles_in_one_read_is_handled_at_the_instants_a_wire_would_have_had(previous_sync_ago_s):
+    """TCP merges the cycles that queued up while the server stalled into one segment with one stamp. Each
+    cycle's frames are handled at its SYNC's instant, rebuilt from the drives' SYNC period (0x1006): the last
+    SYNC at the read's time, each earlier one a period before, never before the previous SYNC."""
+    buses = {"can0": DriveBus.with_nodes((1,))}
+    server = SocketcandServer(buses, port=0, rx_timestamps=False)
+    seen = []
+    on_frame = buses["can0"].on_frame
+    buses["can0"].on_frame = lambda arb, data, now_s, is_ext=False: (seen.append((arb, now_s)),
+                                                                     on_frame(arb, data, now_s, is_ext))
+    try:
+        sock = _raw_client(server, "can0")
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.sendall(b"< send 601 8 23 6 10 0 88 13 0 0 >< send 000 2 1 0 >")  # 0x1006 = 5000 us, NMT start
+        _exchange(server, sock, [], settle_s=0.02)
+        drive = buses["can0"].drives[1]
+        assert drive.nmt_state == 0x05 and buses["can0"].sync_period_s() == 0.005
+        t_read = time.monotonic() + 1.0
+        if previous_sync_ago_s is not None:
+            sock.sendall(b"< send 080 0  >")
+            time.sleep(0.02)
+            server.poll(t_read - previous_sync_ago_s, 0.0)
+        seen.clear()
+        cycle = b"< send 201 6 F 0 10 0 0 0 >< send 080 0  >"
+        sock.sendall(cycle * 4)
+        time.sleep(0.02)
+        server.poll(t_read, 0.0)
+        syncs = [t - t_read for arb, t in seen if arb == 0x080]
+        rpdos = [t - t_read for arb, t in seen if arb == 0x201]
+        if previous_sync_ago_s is None:
+            expected = [-0.015, -0.010, -0.005, 0.0]
+        else:  # 12 ms since the previous SYNC: four SYNCs spread over it, 3 ms apart, where that is later
+            expected = [-0.009, -0.006, -0.003, 0.0]
+        assert syncs == pytest.approx(expected, abs=1e-9) and rpdos == pytest.approx(expected, abs=1e-9)
+        assert server.counters["syncs_retimed"] == 3 and drive.counters["syncs"] == 4 + (previous_sync_ago_s
+                                                                                          is not None)
+        sock.close()
+    finally:
+        server.close()

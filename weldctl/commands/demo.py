@@ -286,8 +286,10 @@ def run(args) -> int:
             "sync_spread_us": sim_status["sync_spread_us"],
             "drive_watchdog_floor_ms": DEMO_WATCHDOG_FLOOR_MS,
             # The simulated cell's own loop: late ticks taken in one chunk, dropped backlogs, wall - plant time.
-            "sim_cell": {k: sim_status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s",
-                                                    "tick_work_max_s", "tick_work_mean_s", "cpu_fraction")},
+            "sim_cell": {**{k: sim_status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s",
+                                                       "tick_work_max_s", "tick_work_mean_s", "cpu_fraction")},
+                         # SYNCs of a backlog merged into one TCP read, handled at rebuilt instants
+                         "syncs_retimed": sim_status["socketcand"].get("syncs_retimed", 0)},
             "status_states": list(dict.fromkeys(seen)),  # the distinct states `status` answered, in order
             "telemetry_records": len(records),
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",
@@ -313,6 +315,17 @@ def run(args) -> int:
                                            "stage_max_us": {k: v["max_us"] for k, v in st["stages"].items()}}
             print(f"weldctl demo: daemon loop at failure: {json.dumps(summary['stats_at_failure'])}", file=sys.stderr)
         except (WeldctlError, OSError, KeyError):
+            pass
+        try:  # and the simulated cell's: a stall of its loop shows as stale feedback or sensor silence
+            with IpcClient(work / "sim-cell.sock", timeout_s=2.0) as sim:
+                st = sim.call("status")
+            summary["sim_cell_at_failure"] = {
+                **{k: st[k] for k in ("fell_behind", "resyncs", "lag_s", "tick_work_max_s", "cpu_fraction")},
+                "sync_spread_us_max": st["sync_spread_us"].get("max"),
+                "syncs_retimed": st["socketcand"].get("syncs_retimed", 0)}
+            print(f"weldctl demo: simulated cell at failure: {json.dumps(summary['sim_cell_at_failure'])}",
+                  file=sys.stderr)
+        except (WeldctlError, OSError, KeyError, TypeError):
             pass
     finally:
         rc_d, rc_c = _stop(daemon), _stop(cellp)
