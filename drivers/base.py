@@ -154,8 +154,16 @@ class ServoGroup(Protocol):
         """Stage targets and controlwords for the next sync(). Real-time safe."""
         ...
 
+    def send_pdos(self) -> None:
+        """Send the staged commands now, ahead of sync(), which then sends only the SYNC. With several groups
+        the controller sends every group's commands first and then the SYNCs back to back, so no bus's SYNC
+        waits behind another bus's commands. Real-time safe. A transport whose commands and SYNC are one
+        exchange (EtherCAT process data) does nothing here."""
+        ...
+
     def sync(self) -> None:
-        """Send every staged command, then the one SYNC of the cycle. Real-time safe."""
+        """Send every staged command not sent yet by send_pdos(), then the one SYNC of the cycle. Real-time
+        safe."""
         ...
 
     def quick_stop(self) -> None:

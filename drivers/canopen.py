@@ -467,7 +467,9 @@ class CanopenServoGroup(Cia402Group):
         self._tx_cw = np.zeros(n, dtype=np.uint16)
         self._txbuf = np.zeros(kern.tx_buf_bytes(n), dtype=np.uint8)
         self._txview = memoryview(self._txbuf)
-        self._tx_len = np.zeros(2, dtype=np.int64)  # RPDOs + SYNC, and with the master heartbeat after them
+        # RPDOs + SYNC, with the master heartbeat after them, and the RPDOs alone (send_pdos)
+        self._tx_len = np.zeros(3, dtype=np.int64)
+        self._pdos_sent = False  # send_pdos() sent this cycle's RPDOs: sync() sends from the SYNC on
         self._tx_scratch = np.zeros(8, dtype=np.uint8)
         self._tx_text = False  # the bus takes encoded text (SocketcandBatchBus.send_encoded)
         self._tx_dirty = True  # staged by _stage/quick_stop since the text was last encoded
@@ -734,8 +736,40 @@ class CanopenServoGroup(Cia402Group):
         self._last_cw[i] = controlword
         self._tx_dirty = True  # encoded again by sync()
 
+    def send_pdos(self) -> None:
+        """Send the staged RPDOs now; the next sync() sends the SYNC (and heartbeat) only. RT-safe.
+
+        On loopback the first write of a cycle is the one that wakes the simulated cell's process; done
+        before any SYNC, a stall of this process there delays every bus's SYNC alike instead of one bus
+        against another (side by side on the dev VM: SYNC spread over three sockets p50 35 -> 3.6 us, p99
+        80-106 -> 9 us). Failures are counted as in sync()."""
+        bus = self._bus
+        if bus is None or not self._opened:
+            return
+        try:
+            if self._tx_text:
+                self._encode_if_dirty()
+                bus.send_encoded(self._txview[:self._tx_len[2]])
+            else:
+                self._send_rpdo_msgs(bus)
+            self._pdos_sent = True
+        except Exception:  # noqa: BLE001 - counted, see sync()
+            self._cnt[kern.TX_ERRORS] += 1
+
+    def _encode_if_dirty(self) -> None:
+        if self._tx_dirty:
+            kern.encode_cycle(self._node_ids_arr, self._tx_cw, self._cmd_counts, self._txbuf, self._tx_len,
+                              self._tx_scratch, SYNC_ID, 0x700 + self.master_node_id, 0x05)
+            self._tx_dirty = False
+
+    def _send_rpdo_msgs(self, bus) -> None:
+        pack = _RPDO_FMT.pack_into
+        for msg, cw, target in zip(self._rpdo_msgs, self._tx_cw.tolist(), self._cmd_counts.tolist(), strict=True):
+            pack(msg.data, 0, cw, target)
+            bus.send(msg)
+
     def sync(self) -> None:
-        """Send every RPDO, then ONE SYNC (and the master heartbeat when due). RT-safe.
+        """Send every RPDO (unless send_pdos() did), then ONE SYNC (and the master heartbeat when due). RT-safe.
 
         A failing send is counted in counters['tx_errors'], not raised: the drives' watchdogs and the
         feedback ages report the consequence.
@@ -743,22 +777,18 @@ class CanopenServoGroup(Cia402Group):
         bus = self._bus
         if bus is None or not self._opened:
             return
+        sent, self._pdos_sent = self._pdos_sent, False
         try:
             now = self.clock()
             heartbeat = bool(self.heartbeat_ms) and now - self._last_master_hb_t >= self._hb_due_s
             if self._tx_text:
-                # One socket write for the cycle: RPDOs, SYNC, then the heartbeat when due (same order).
-                if self._tx_dirty:
-                    kern.encode_cycle(self._node_ids_arr, self._tx_cw, self._cmd_counts, self._txbuf, self._tx_len,
-                                      self._tx_scratch, SYNC_ID, 0x700 + self.master_node_id, 0x05)
-                    self._tx_dirty = False
-                bus.send_encoded(self._txview[:self._tx_len[1] if heartbeat else self._tx_len[0]])
+                # One socket write: RPDOs (unless already sent), SYNC, then the heartbeat when due.
+                self._encode_if_dirty()
+                start = self._tx_len[2] if sent else 0
+                bus.send_encoded(self._txview[start:self._tx_len[1] if heartbeat else self._tx_len[0]])
             else:
-                pack = _RPDO_FMT.pack_into
-                for msg, cw, target in zip(self._rpdo_msgs, self._tx_cw.tolist(), self._cmd_counts.tolist(),
-                                           strict=True):
-                    pack(msg.data, 0, cw, target)
-                    bus.send(msg)
+                if not sent:
+                    self._send_rpdo_msgs(bus)
                 bus.send(self._sync_msg)
                 if heartbeat:
                     bus.send(self._hb_msg)

@@ -428,6 +428,10 @@ class EthercatServoGroup(Cia402Group):
         _RXPDO_FMT.pack_into(self._out_bufs[i], 0, controlword & 0xFFFF, target_counts)
         self._last_cw[i] = controlword
 
+    def send_pdos(self) -> None:
+        """Nothing: the outputs travel in sync()'s one process-data frame, which every slave latches on its
+        distributed clock. RT-safe."""
+
     def sync(self) -> None:
         """Copy every staged output into the process image and send the one frame of the cycle. RT-safe.
 

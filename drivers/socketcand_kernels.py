@@ -486,9 +486,9 @@ def stage_cycle(pos_cmd_rad, controlword, quick_stop, quick_stop_cw, counts_per_
                 cmd_counts, tx_cw, last_cw, txbuf, tx_len, scratch, sync_id, hb_id, hb_state, encode):
     """Stage one cycle: counts = clip(rint(rad * counts_per_rad + offset), int32) (cia402.rad_to_counts),
     controlwords (every one quick_stop_cw after a quick stop), last_cw; with `encode`, the RPDO elements
-    (0x200 + node: controlword U16 + target I32, little-endian) then the SYNC into txbuf, length in tx_len[0],
-    the master heartbeat element after them (total in tx_len[1]). Returns False (nothing staged) if a target
-    is NaN."""
+    (0x200 + node: controlword U16 + target I32, little-endian; their length in tx_len[2]) then the SYNC into
+    txbuf, length in tx_len[0], the master heartbeat element after them (total in tx_len[1]). Returns False
+    (nothing staged) if a target is NaN."""
     n = len(node_ids)
     for i in range(n):
         if np.isnan(pos_cmd_rad[i] * counts_per_rad[i] + offset_counts[i]):
@@ -507,8 +507,9 @@ def stage_cycle(pos_cmd_rad, controlword, quick_stop, quick_stop_cw, counts_per_
 
 @numba.njit(cache=True)
 def encode_cycle(node_ids, tx_cw, targets, txbuf, tx_len, scratch, sync_id, hb_id, hb_state):
-    """The cycle's text from the staged controlwords and targets: RPDO elements, SYNC (tx_len[0] bytes), then
-    the master heartbeat `< send 7xx 1 5 >` (tx_len[1] bytes in all). scratch: (8,) uint8."""
+    """The cycle's text from the staged controlwords and targets: RPDO elements (tx_len[2] bytes), SYNC
+    (tx_len[0] bytes with them), then the master heartbeat `< send 7xx 1 5 >` (tx_len[1] bytes in all).
+    scratch: (8,) uint8."""
     data = scratch
     p = 0
     for i in range(len(node_ids)):
@@ -521,6 +522,7 @@ def encode_cycle(node_ids, tx_cw, targets, txbuf, tx_len, scratch, sync_id, hb_i
         data[4] = (t >> 16) & 0xFF
         data[5] = t >> 24
         p = put_send_element(txbuf, p, 0x200 + node_ids[i], data, 6)
+    tx_len[2] = p
     p = put_send_element(txbuf, p, sync_id, data, 0)
     tx_len[0] = p
     data[0] = hb_state
@@ -584,7 +586,7 @@ def warm() -> None:
     rx_cycle(-1, False, buf, rx_state, rec, np.zeros(8, np.uint8), np.ones(1, np.int32), bus_c, 1, 0.0, route, lut,
              f64, f64, *fb, f64, i64, f64, cnt)
     txbuf = np.zeros(tx_buf_bytes(n), dtype=np.uint8)
-    tx_len = np.zeros(2, dtype=np.int64)
+    tx_len = np.zeros(3, dtype=np.int64)
     u16 = np.zeros(n, np.uint16)
     scratch = np.zeros(8, np.uint8)
     stage_cycle(f64, u16, False, 2, f64 + 1.0, f64, np.ones(n, np.int64), i64, u16, u16.copy(), txbuf, tx_len,

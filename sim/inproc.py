@@ -103,6 +103,9 @@ class PlantServoGroup:
             if st == DriveState.OPERATION_ENABLED and not self.blocked_axes[i]:
                 self.target_rad[i] = cmd.pos_cmd_rad[i]
 
+    def send_pdos(self) -> None:
+        """Nothing to send: sync() takes the targets (the plant has no transport)."""
+
     def sync(self) -> None:
         """The lockstep loop advances the plant; an axis that is not enabled holds where it is (its brake)."""
         q = self.plant.q_fb_rad[self.sl]

@@ -116,18 +116,23 @@ ONE_CYCLE_FRAMES = [
 ]
 
 
-def _send_one_cycle(g):
-    """Write one command to the six axes of group g, sync, and give the frames 50 ms to arrive; the command."""
+def _send_one_cycle(g, split=False):
+    """Write one command to the six axes of group g, sync (after send_pdos() with `split`, as the daemon
+    does), and give the frames 50 ms to arrive; the command."""
     cmd = AxisCommand.zeros(6)
     cmd.pos_cmd_rad[:] = [0.001, -0.002, 0.5, -1.0, 2.0, 0.0]
     cmd.controlword[:] = [0x0F, 0x0F, 0x0F, 0x0F, 0x0F, 0x10F]
     g.write(cmd)
+    if split:
+        g.send_pdos()
+        time.sleep(0.02)  # the RPDOs are out before the SYNC is sent
     g.sync()
     time.sleep(0.05)
     return cmd
 
 
-def test_cycle_transcript_six_drives_and_ramp_following():
+@pytest.mark.parametrize("split", [False, True])
+def test_cycle_transcript_six_drives_and_ramp_following(split):
     cell = VirtualCell(range(1, 7))
     try:
         g = group(cell, range(1, 7), heartbeat_ms=1000)
@@ -135,7 +140,7 @@ def test_cycle_transcript_six_drives_and_ramp_following():
         g.enable(timeout_s=3.0)
         assert (g.fb.state == DriveState.OPERATION_ENABLED).all()
         cell.recorded()
-        cmd = _send_one_cycle(g)
+        cmd = _send_one_cycle(g, split)
         sent = [f for f in cell.recorded() if f[0] in MASTER_IDS]
         assert sent == ONE_CYCLE_FRAMES
         # 50 cycles of a ramp: feedback follows with the second-order lag plus one cycle.
@@ -569,12 +574,13 @@ def test_encoder_writes_python_cans_text_for_random_commands():
         targets = np.where(rng.random(n) < 0.3, rng.choice(extremes, n),
                            rng.integers(-2**31, 2**31, n)).astype(np.int64)
         txbuf = np.zeros(kern.tx_buf_bytes(n), dtype=np.uint8)
-        tx_len = np.zeros(2, dtype=np.int64)
+        tx_len = np.zeros(3, dtype=np.int64)
         hb_id = 0x700 + int(rng.integers(1, 128))
         kern.encode_cycle(node_ids, cws, targets, txbuf, tx_len, np.zeros(8, np.uint8), 0x080, hb_id, 5)
         cycle, hb = _python_cycle_text(node_ids.tolist(), cws.tolist(), targets.tolist(), hb_id)
         assert bytes(txbuf[:tx_len[0]]) == cycle
         assert bytes(txbuf[tx_len[0]:tx_len[1]]) == hb
+        assert bytes(txbuf[tx_len[2]:tx_len[0]]) == b"< send 080 0  >"  # send_pdos() sends up to the SYNC
         if trial < 100:  # and python-can's own formatter, frame by frame
             msgs = [can.Message(arbitration_id=0x200 + int(i), data=struct.pack("<Hi", int(c), int(t)),
                                 is_extended_id=False) for i, c, t in zip(node_ids, cws, targets, strict=True)]
@@ -598,7 +604,7 @@ def test_stage_counts_are_rad_to_counts_and_quick_stop_overrides():
         tx_cw = np.zeros(n, np.uint16)
         last = np.zeros(n, np.uint16)
         txbuf = np.zeros(kern.tx_buf_bytes(n), np.uint8)
-        tx_len = np.zeros(2, np.int64)
+        tx_len = np.zeros(3, np.int64)
         assert kern.stage_cycle(pos, cw, qs, 0x02, cpr, offset, node_ids, counts, tx_cw, last, txbuf, tx_len,
                                 np.zeros(8, np.uint8), 0x080, 0x77F, 5, True)
         assert counts.tolist() == rad_to_counts(pos, cpr, offset).tolist()
@@ -701,6 +707,22 @@ def test_socketcand_wire_bytes_of_boot_and_one_cycle_are_python_cans():
         _send_one_cycle(g)
         cycle = _pycan_text(ONE_CYCLE_FRAMES)
         assert proxy.take() in (cycle, cycle + _pycan_text([(0x77F, b"\x05")]))
+        # send_pdos() then sync(): the RPDOs alone first, then the SYNC; the same stream, in two writes.
+        cmd = AxisCommand.zeros(6)
+        cmd.pos_cmd_rad[:] = [0.001, -0.002, 0.5, -1.0, 2.0, 0.0]
+        cmd.controlword[:] = [0x0F, 0x0F, 0x0F, 0x0F, 0x0F, 0x10F]
+        g.write(cmd)
+        sends = g._bus.counters["send_calls"]
+        g.send_pdos()
+        time.sleep(0.05)
+        assert proxy.take() == _pycan_text(ONE_CYCLE_FRAMES[:-1])
+        g.sync()
+        time.sleep(0.05)
+        assert proxy.take() in (_pycan_text(ONE_CYCLE_FRAMES[-1:]), _pycan_text([(0x080, b""), (0x77F, b"\x05")]))
+        g.sync()  # without send_pdos() again: the whole cycle in one write
+        time.sleep(0.05)
+        assert proxy.take() in (cycle, cycle + _pycan_text([(0x77F, b"\x05")]))
+        assert g._bus.counters["send_calls"] == sends + 3
         fb = g.read()
         assert (fb.state == DriveState.OPERATION_ENABLED).all() and g.counters["rx_malformed"] == 0
         assert g.counters["rx_frames"] > 0 and g._bus.counters["recv_calls"] > 0

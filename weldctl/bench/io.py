@@ -228,6 +228,8 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
             for g, c in zip(groups, cmds, strict=True):
                 g.read()
                 g.write(c)
+            for g in groups:  # as the daemon: every bus's RPDOs, then the SYNCs back to back
+                g.send_pdos()
             for g in groups:
                 g.sync()
             t1 = pc()

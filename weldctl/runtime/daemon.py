@@ -709,8 +709,12 @@ class Daemon:
                 g.write(cmd)
             except DriverError as exc:
                 self.trip(f"drive {self.cell.robots[j].name}", str(exc))
-        # Every bus staged first, then the SYNCs back to back: the drives latch at their SYNC, so the gap
+        # Every bus's RPDOs first, then the SYNCs back to back: the drives latch at their SYNC, so the gap
         # between the buses' SYNCs is how far apart the robots move (~5 um of grasp error per 0.1 ms here).
+        # A stall of this process inside the first writes (on loopback they wake the simulated cell) then
+        # delays every SYNC alike instead of one bus's against another's (drivers/canopen.py send_pdos).
+        for g in self.servos:
+            g.send_pdos()
         for g in self.servos:
             g.sync()
 
