@@ -189,3 +189,5 @@ def test_bench_io_times_the_cycle_io_against_a_sim_cell_process(capsys):
     assert r["cycles"] == 60 and r["warmup_cycles"] == 20 and 0 <= r["incomplete_cycles"] <= 60
     assert r["drives_enabled"] == 18 and r["exit_code"] == 0
     assert r["placement"]["fifo_priority"] == 0 and r["placement"]["bench_cpu"] is None
+    spread = r["sim_cell"]["sync_spread_us"]  # the three buses' SYNCs as the drives saw them
+    assert spread["n"] >= 60 and 0.0 <= spread["p50"] <= spread["max"] and len(spread["offset_mean_per_bus"]) == 3

@@ -179,7 +179,7 @@ def _proc_cpu_s(pid: int) -> float | None:
 
 
 def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=None,
-            warmup_cycles: int = WARMUP_CYCLES) -> dict:
+            warmup_cycles: int = WARMUP_CYCLES, pdos_first: bool = True) -> dict:
     """Run warmup_cycles untimed, then `cycles` timed I/O cycles, on the cell's period; return figures in µs and
     counts (of the timed cycles).
 
@@ -187,7 +187,8 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
     POLL_SLEEP_S (also the fallback when a group has no socket). gc_budget: a GcBudget already warmed up
     (its full collection done) by the caller; without one, one is made and warmed up here, and that full
     collection (tens of ms with numpy and pinocchio loaded) must not fall between enabling the drives and
-    the first cycle, or their SYNC watchdog stops them."""
+    the first cycle, or their SYNC watchdog stops them. pdos_first: every bus's RPDOs, then the SYNCs (as the
+    daemon); False: one write per bus with its SYNC (as before send_pdos), for a side-by-side comparison."""
     from weldctl.drivers.base import AxisCommand
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.scheduler import GcBudget, Scheduler
@@ -228,8 +229,9 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
             for g, c in zip(groups, cmds, strict=True):
                 g.read()
                 g.write(c)
-            for g in groups:  # as the daemon: every bus's RPDOs, then the SYNCs back to back
-                g.send_pdos()
+            if pdos_first:  # as the daemon: every bus's RPDOs, then the SYNCs back to back
+                for g in groups:
+                    g.send_pdos()
             for g in groups:
                 g.sync()
             t1 = pc()
@@ -270,7 +272,8 @@ def time_io(cell, sensors, groups, cycles: int, wait: str = "select", gc_budget=
 
 
 def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_CELL, wait: str = "select",
-              fifo_priority: int = DEMO_FIFO_PRIORITY, warmup_cycles: int = WARMUP_CYCLES) -> dict:
+              fifo_priority: int = DEMO_FIFO_PRIORITY, warmup_cycles: int = WARMUP_CYCLES,
+              pdos_first: bool = True) -> dict:
     """Start sim-cell, open the drivers, time the cycles, stop everything; the figures plus sim-cell's own.
 
     fifo_priority > 0: placed as `weldctl demo` places the daemon (module docstring), this process's
@@ -301,7 +304,7 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
                     enable_groups(groups, cell.scheduler.period_s)
                     cpu0, wall0 = _proc_cpu_s(proc.pid), time.monotonic()
                     result = time_io(cell, sensors, groups, cycles, wait=wait, gc_budget=gcb,
-                                     warmup_cycles=warmup_cycles)
+                                     warmup_cycles=warmup_cycles, pdos_first=pdos_first)
                     cpu1, wall1 = _proc_cpu_s(proc.pid), time.monotonic()
                 finally:
                     gcb.restore()
@@ -320,6 +323,8 @@ def run_bench(cycles: int, tcp_tune: bool = False, config: str | Path = DEFAULT_
             "wall_s": wall,
             "drive_states_after": _state_counts(after),
             "tick_work_max_ms": after["tick_work_max_s"] * 1e3, "tick_work_mean_ms": after["tick_work_mean_s"] * 1e3,
+            # How far apart the buses' SYNCs reached the emulated drives (over the whole run, warm-up included).
+            "sync_spread_us": after["sync_spread_us"],
             "emcy_during_bench": sum(d["emcy"] for b in after["buses"].values() for d in b.values())
             - sum(d["emcy"] for b in before["buses"].values() for d in b.values()),
         }
@@ -364,6 +369,8 @@ def register(subparsers) -> None:
     parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N",
                         help="SCHED_FIFO priority of the timed loop, pinned to the last CPU with sim-cell on the "
                              "first, as the demo runs the daemon (default %(default)s; 0: both time-shared, unpinned)")
+    parser.add_argument("--one-write-per-bus", action="store_true",
+                        help="send each bus's RPDOs and SYNC in one write (the order before send_pdos), to compare")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -378,7 +385,8 @@ def run(args) -> int:
     if args.warmup_cycles < 0:
         raise WeldctlError(f"--warmup-cycles = {args.warmup_cycles} must not be negative")
     r = run_bench(args.cycles, tcp_tune=args.tcp_tune, config=args.config, wait=args.wait,
-                  fifo_priority=args.fifo_priority, warmup_cycles=args.warmup_cycles)
+                  fifo_priority=args.fifo_priority, warmup_cycles=args.warmup_cycles,
+                  pdos_first=not args.one_write_per_bus)
     if args.json:
         print(json.dumps(r))
         return 0
@@ -403,6 +411,10 @@ def run(args) -> int:
           f"{sc['ticks_during_bench']} ticks, CPU {100 * sc['cpu_fraction_overall']:.0f}% of one core overall, "
           f"{_percent(sc['cpu_fraction_bench'])} during the cycles, exit {r['exit_code']}")
     print(f"  sim-cell tick work: mean {sc['tick_work_mean_ms']:.2f} ms, max {sc['tick_work_max_ms']:.2f} ms")
+    ss = sc["sync_spread_us"]
+    if ss.get("n"):
+        print(f"  SYNC spread over the buses at the drives, us: p50 {ss['p50']:.1f}  p99 {ss['p99']:.1f}  "
+              f"max {ss['max']:.0f}  (mean offset per bus {', '.join(f'{o:.1f}' for o in ss['offset_mean_per_bus'])})")
     print(f"  drives enabled at the end of the timed cycles {r['drives_enabled']}/18; after the run: "
           f"{sc['drive_states_after']}, EMCY frames during it {sc['emcy_during_bench']}")
     return 0
