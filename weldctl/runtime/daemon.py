@@ -64,6 +64,10 @@ _OP_ENABLED = int(DriveState.OPERATION_ENABLED)
 STOP_SETTLE_CYCLES = 10
 PLANNER_TIMEOUT_CYCLES = 1000  # 5 s at 5 ms: a held approach plans in ~10 ms; a late reply is then ignored
 SENT_RING = 8  # commands kept for the following-error monitor (more than any bus's feedback delay)
+# Records go to the telemetry writer child every this many cycles (40 ms), not every cycle: each hand-over is a
+# pipe write that wakes the child on the other CPU plus the reply/exit checks, ~80 us of the publish stage in the
+# demo; the records wait in the preallocated buffer meanwhile (8 of ~1 KB in 4 MB) and a stop flushes them all.
+TELEMETRY_FLUSH_CYCLES = 8
 
 
 @dataclass
@@ -722,7 +726,8 @@ class Daemon:
         if self.telemetry is not None:
             if self.telemetry.append(self.record()):
                 self.telemetry_records += 1
-            self.telemetry.flush()
+            if self.cycle % TELEMETRY_FLUSH_CYCLES == 0:
+                self.telemetry.flush()
         if self._telemetry_closing:
             closing = self._telemetry_closing
             if closing[0].close_step():
