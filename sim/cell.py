@@ -62,6 +62,10 @@ from .socketcand import SocketcandServer
 
 TICK_S = 0.001  # plant chunk and loop rate (1 kHz)
 MAX_CHUNK_TICKS = 5  # a late wake-up steps at most this many ticks at once (one 5 ms controller cycle)
+# Between two plant feedbacks a drive extrapolates its position at the plant's velocity for at most this long
+# (a tick and its jitter); past it, it holds. A stall of this process would otherwise let the drives' own
+# position run ahead of the plant and trip their following-error check (DriveConfig.extrapolation_max_s).
+DRIVE_EXTRAPOLATION_S = 2 * TICK_S
 # SYNC-loss watchdog of the emulated drives, in interpolation periods: 8 x 5 ms = 40 ms. Two processes
 # sharing two cores with other work stall now and then for 15-20 ms; a real drive on a real bus would use
 # 3. A dead master is caught by this watchdog (40 ms; the heartbeat consumer waits 45 ms, below) within the
@@ -218,6 +222,7 @@ class SimCell:
                 pos = float(self.q0_rad[j] * cpr)
                 cfg = DriveConfig(
                     servo_bandwidth_hz=0.0, damping=1.0,  # the plant is the servo (module docstring)
+                    extrapolation_max_s=DRIVE_EXTRAPOLATION_S,
                     following_error_window_counts=min(0xFFFFFFFE, round(d.following_error_max_rad * abs(cpr))),
                     initial_pos_counts=round(pos), seed=spec.seed * 1000 + j,
                     sync_timeout_factor=SIM_SYNC_TIMEOUT_FACTOR, sync_timeout_min_ms=float(watchdog_floor_ms),
@@ -506,6 +511,7 @@ class SimCell:
             d = ax.drive
             d.pos_counts = q[ax.j] * ax.cpr
             d.vel_counts_s = qd[ax.j] * ax.cpr
+            d.extrapolation_left_s = DRIVE_EXTRAPOLATION_S
 
     def _take_samples(self) -> None:
         for i in range(2):

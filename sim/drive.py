@@ -91,6 +91,11 @@ class DriveConfig:
     heartbeat_consumer_min_ms: int = 0  # the consumer time is at least this (0: exactly as 0x1016 says)
     sync_timeout_min_ms: float = 0.0  # the SYNC-loss time is at least this (0: sync_timeout_factor alone)
     ramp_substep_s: float = 0.001  # integration substep while a stop ramp runs
+    # With servo_bandwidth_hz 0 (a host's plant is the servo, sim-cell) the drive only extrapolates its position
+    # between the host's feedbacks, and no further than this past the last one (the host re-arms it with
+    # `extrapolation_left_s`). Over a stall of the host it would otherwise run ahead of the plant at the last
+    # velocity and, checked at a backlog's several instants, trip its own following-error window.
+    extrapolation_max_s: float = math.inf
     seed: int = 0
     vendor_id: int = 0x00000A11
 
@@ -164,6 +169,7 @@ class CiA402Drive:
         self._settled_t: float | None = None
         self.pos_counts = float(self.config.initial_pos_counts)
         self.vel_counts_s = 0.0
+        self.extrapolation_left_s = self.config.extrapolation_max_s  # see DriveConfig.extrapolation_max_s
         # injections
         self.frame_loss_fraction = 0.0
         self.tpdo_frozen: str | None = None  # None, "silent" (no TPDO) or "stale" (old data repeated)
@@ -525,8 +531,12 @@ class CiA402Drive:
         zeta = self.config.damping
         t_left = dt
         while t_left > 1e-12:
+            h_pos = None
             if self._ramp_vel is None:
                 h = t_left
+                if wn == 0.0:  # no servo of its own: extrapolate, at most extrapolation_left_s in all
+                    h_pos = min(h, self.extrapolation_left_s)
+                    self.extrapolation_left_s -= h_pos
             else:
                 h = min(t_left, self.config.ramp_substep_s)
                 dv = self._ramp_decel * h
@@ -534,7 +544,7 @@ class CiA402Drive:
                 v1 = math.copysign(max(abs(v0) - dv, 0.0), v0)
                 self._ref += 0.5 * (v0 + v1) * h
                 self._ramp_vel = v1
-            e, v = servo_step(self.pos_counts - self._ref, self.vel_counts_s, h, wn, zeta)
+            e, v = servo_step(self.pos_counts - self._ref, self.vel_counts_s, h if h_pos is None else h_pos, wn, zeta)
             self.pos_counts = self._ref + e
             self.vel_counts_s = v
             t_left -= h

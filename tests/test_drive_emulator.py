@@ -3,6 +3,7 @@
 import math
 import struct
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -532,3 +533,27 @@ def test_a_backlog_of_sync_latches_is_caught_up_as_the_drive_interpolated_them()
             assert late.keys() < on_time.keys()  # the stalled ticks between chunk ends were never evaluated
             worst = max(abs(late[t] - on_time[t]) for t in late)
             assert worst < 1e-6, (seed, stall, worst)
+
+
+def _stalled_host_faults(extrapolation_max_s):
+    """A drive whose plant is the host's (servo 0 Hz), last fed moving at 10 000 counts/s, then handed a
+    backlog's frames at their own instants over 100 ms with no feedback in between (the host stood still)."""
+    r = enabled_rig(servo_bandwidth_hz=0.0, following_error_window_counts=300,
+                    extrapolation_max_s=extrapolation_max_s)
+    d = r.d
+    d.pos_counts, d.vel_counts_s, d.demand_counts = 0.0, 10_000.0, 0.0
+    d.extrapolation_left_s = extrapolation_max_s  # the host's feedback re-arms it
+    for _ in range(20):  # a SYNC every 5 ms, as SocketcandServer times a backlog
+        r.t += 0.005
+        r.frame(0x080, b"")
+    return S(d.state), d.pos_counts, r.emcy_codes()
+
+
+def test_a_drive_fed_by_a_host_extrapolates_only_briefly_past_its_feedback():
+    """Capped (as sim-cell runs its drives) the drive holds 2 ms past the host's last feedback and its following
+    error stays what the plant's is; uncapped it runs ahead at the last velocity (1000 counts in 100 ms against
+    a 300-count window) and faults with EMCY 0x8611 (once seen in a demo after a 100 ms stall of sim-cell)."""
+    state, pos, emcy = _stalled_host_faults(0.002)
+    assert state is S.OPERATION_ENABLED and pos == pytest.approx(20.0) and 0x8611 not in emcy
+    state, pos, emcy = _stalled_host_faults(math.inf)
+    assert state is not S.OPERATION_ENABLED and 0x8611 in emcy
