@@ -29,11 +29,16 @@ TICK_S = 0.001
 MAX_STATE_CYCLES = 40_000
 
 
-def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None = None) -> dict:
+def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None = None,
+                        sim_stalls: tuple[int, ...] = (), stall_cycles: int = 4) -> dict:
     """enable -> calibrate-ft (grippers open) -> grasp -> held approach -> weld -> release, as `weldctl demo`
-    does, on a virtual clock; returns the plant's truth over the weld ({rms,max}_internal_force_error_n, the
-    same definitions as `weldctl sim`) and the calibration found. Not real-time; about 25 s here.
-    Raises WeldctlError if the daemon faults or a state is not reached."""
+    does, on a virtual clock; returns the plant's truth over the weld ({rms,max}_internal_force_error_n at the
+    cycles' ends, the same definitions as `weldctl sim`) and the calibration found. Not real-time; about 25 s
+    here. Raises WeldctlError if the daemon faults or a state is not reached.
+
+    sim_stalls: welding cycles (0 = the first) from which the simulated cell stands still for `stall_cycles`
+    cycles, as a stalled sim-cell process does: its sockets unread, its ticks owed, then caught up.
+    `max_internal_force_error_n_catchup` is the largest error at the plant ticks of those catch-ups."""
     from weldctl.drivers import make_sensor
     from weldctl.drivers.canopen import CanopenServoGroup
     from weldctl.paths import DEFAULT_CELL
@@ -91,14 +96,25 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
             stop.set()
             th.join()
 
+        goal = cell.control.h_int_des[2]
+        weld = {"cycle": -1, "catchup_err": [0.0]}  # welding cycles so far; worst error at catch-up ticks
+        stalled_at = {s + i for s in sim_stalls for i in range(stall_cycles)}
+
         def cycle() -> None:
             d.step()
-            sim.server.poll(t_virtual[0], 0.0, step_all=False)  # the SYNCs latch at the cycle's instant
+            stalled = weld["cycle"] in stalled_at
+            if not stalled:
+                sim.server.poll(t_virtual[0], 0.0, step_all=False)  # the SYNCs latch at the cycle's instant
             for _ in range(round(cell.scheduler.period_s / TICK_S)):
                 t_virtual[0] = round(t_virtual[0] + TICK_S, 9)
+                if stalled:
+                    continue  # the process stands still: frames wait in the sockets, ticks are owed
                 n = sim._due_ticks(t_virtual[0])
                 if n:
                     sim.tick(t_virtual[0], n)
+                    if n > 1:  # a catch-up chunk
+                        h = sim.plant.true_wrenches_obj()
+                        weld["catchup_err"][0] = max(weld["catchup_err"][0], abs(0.5 * (h[2] - h[8]) - goal))
 
         def run(until: str) -> None:
             for _ in range(MAX_STATE_CYCLES):
@@ -126,9 +142,9 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
         sim._h_disturb({"at_s": ctl.engage_ramp_s + ctl.engage_settle_s})  # timeline from the torch start
         d.command("weld")
         run("welding")
-        goal = ctl.h_int_des[2]
         err = []
         while d.state == "welding":
+            weld["cycle"] += 1
             cycle()
             h = sim.plant.true_wrenches_obj()
             err.append(0.5 * (h[2] - h[8]) - goal)
@@ -136,6 +152,7 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
         e = np.array(err)
         return {"cycles": len(e), "rms_internal_force_error_n": float(np.sqrt(np.mean(e ** 2))),
                 "max_internal_force_error_n": float(np.abs(e).max()),
+                "max_internal_force_error_n_catchup": float(weld["catchup_err"][0]),
                 "calibration_mass_kg": [float(m.mass_kg) for m in models]}
     finally:
         if d is not None:
