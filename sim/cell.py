@@ -460,10 +460,7 @@ class SimCell:
                     t_sync = d.last_sync_t_s
                     if not now_s - ax.ip_s <= t_sync <= now_s:
                         t_sync = now_s
-                    ax.ref_seen = ref
-                    ax.ip_from = _ramp_at(ax, t_sync)
-                    ax.ip_to, ax.ip_t0 = ref, t_sync
-                    ax.ip_s = _interpolation_period_s(d)
+                    _ramp_to(ax, ref, t_sync, _interpolation_period_s(d))
                 ax.cmd = _ramp_at(ax, now_s)
                 d.demand_counts = ax.cmd  # the drive's following-error check compares the demand
             else:
@@ -740,12 +737,16 @@ def _replay_latches(ax: _Axis, drive: CiA402Drive, now_s: float) -> None:
             break
         ip_s = _interpolation_period_s(drive)
         # Never before the ramp it ends nor more than a period back (a stamp from before a resync).
-        t_sync = max(t_sync, ax.ip_t0, now_s - ip_s)
-        ax.ip_from = _ramp_at(ax, t_sync)
-        ax.ref_seen = ax.ip_to = drive.latch_counts[i]
-        ax.ip_t0, ax.ip_s = t_sync, ip_s
+        _ramp_to(ax, drive.latch_counts[i], max(t_sync, ax.ip_t0, now_s - ip_s), ip_s)
         m += 1
     ax.latch_seen = m
+
+
+def _ramp_to(ax: _Axis, target_counts: float, t0_s: float, ip_s: float) -> None:
+    """Start the axis's interpolation to target_counts at t0_s over ip_s, from where its ramp is then."""
+    ax.ip_from = _ramp_at(ax, t0_s)
+    ax.ref_seen = ax.ip_to = target_counts
+    ax.ip_t0, ax.ip_s = t0_s, ip_s
 
 
 def _ramp_at(ax: _Axis, t_s: float) -> float:

@@ -531,20 +531,19 @@ class CiA402Drive:
         zeta = self.config.damping
         t_left = dt
         while t_left > 1e-12:
-            h_pos = None
             if self._ramp_vel is None:
-                h = t_left
+                h = h_pos = t_left
                 if wn == 0.0:  # no servo of its own: extrapolate, at most extrapolation_left_s in all
                     h_pos = min(h, self.extrapolation_left_s)
                     self.extrapolation_left_s -= h_pos
             else:
-                h = min(t_left, self.config.ramp_substep_s)
+                h = h_pos = min(t_left, self.config.ramp_substep_s)
                 dv = self._ramp_decel * h
                 v0 = self._ramp_vel
                 v1 = math.copysign(max(abs(v0) - dv, 0.0), v0)
                 self._ref += 0.5 * (v0 + v1) * h
                 self._ramp_vel = v1
-            e, v = servo_step(self.pos_counts - self._ref, self.vel_counts_s, h if h_pos is None else h_pos, wn, zeta)
+            e, v = servo_step(self.pos_counts - self._ref, self.vel_counts_s, h_pos, wn, zeta)
             self.pos_counts = self._ref + e
             self.vel_counts_s = v
             t_left -= h

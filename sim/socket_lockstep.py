@@ -97,7 +97,7 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
             th.join()
 
         goal = cell.control.h_int_des[2]
-        weld = {"cycle": -1, "catchup_err": [0.0]}  # welding cycles so far; worst error at catch-up ticks
+        weld = {"cycle": -1, "catchup_err": 0.0}  # welding cycles so far; worst error at catch-up ticks
         stalled_at = {s + i for s in sim_stalls for i in range(stall_cycles)}
 
         def cycle() -> None:
@@ -114,7 +114,7 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
                     sim.tick(t_virtual[0], n)
                     if n > 1:  # a catch-up chunk
                         h = sim.plant.true_wrenches_obj()
-                        weld["catchup_err"][0] = max(weld["catchup_err"][0], abs(0.5 * (h[2] - h[8]) - goal))
+                        weld["catchup_err"] = max(weld["catchup_err"], abs(0.5 * (h[2] - h[8]) - goal))
 
         def run(until: str) -> None:
             for _ in range(MAX_STATE_CYCLES):
@@ -152,7 +152,7 @@ def run_socket_lockstep(scenario_name: str = "paper", config: str | Path | None 
         e = np.array(err)
         return {"cycles": len(e), "rms_internal_force_error_n": float(np.sqrt(np.mean(e ** 2))),
                 "max_internal_force_error_n": float(np.abs(e).max()),
-                "max_internal_force_error_n_catchup": float(weld["catchup_err"][0]),
+                "max_internal_force_error_n_catchup": float(weld["catchup_err"]),
                 "calibration_mass_kg": [float(m.mass_kg) for m in models]}
     finally:
         if d is not None:

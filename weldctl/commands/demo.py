@@ -105,6 +105,15 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
             "truth_rows": len(rows)}
 
 
+def sim_cell_figures(status: dict) -> dict:
+    """The simulated cell's own loop from its `status`: late ticks taken in one chunk, dropped backlogs, wall -
+    plant time, tick work, CPU, and the SYNCs of a backlog merged into one TCP read (handled at rebuilt
+    instants)."""
+    return {**{k: status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s", "tick_work_max_s",
+                                      "tick_work_mean_s", "cpu_fraction")},
+            "syncs_retimed": status["socketcand"].get("syncs_retimed", 0)}
+
+
 def cell_overrides(file_cell, scenario_cell, prefix: str = "") -> list[str]:
     """Dotted keys whose value differs between two cells (the file as the daemon loads it, the scenario's merge)."""
     from weldctl.schema import to_plain
@@ -285,11 +294,7 @@ def run(args) -> int:
             # How far apart the three buses' SYNCs reached the emulated drives (the robots' relative timing).
             "sync_spread_us": sim_status["sync_spread_us"],
             "drive_watchdog_floor_ms": DEMO_WATCHDOG_FLOOR_MS,
-            # The simulated cell's own loop: late ticks taken in one chunk, dropped backlogs, wall - plant time.
-            "sim_cell": {**{k: sim_status[k] for k in ("fell_behind", "resyncs", "max_chunk_ticks", "lag_s",
-                                                       "tick_work_max_s", "tick_work_mean_s", "cpu_fraction")},
-                         # SYNCs of a backlog merged into one TCP read, handled at rebuilt instants
-                         "syncs_retimed": sim_status["socketcand"].get("syncs_retimed", 0)},
+            "sim_cell": sim_cell_figures(sim_status),
             "status_states": list(dict.fromkeys(seen)),  # the distinct states `status` answered, in order
             "telemetry_records": len(records),
             "calibration": [{k: s[k] for k in ("mass_kg", "com_s", "residual_force_n_rms", "residual_torque_nm_rms",
@@ -319,10 +324,8 @@ def run(args) -> int:
         try:  # and the simulated cell's: a stall of its loop shows as stale feedback or sensor silence
             with IpcClient(work / "sim-cell.sock", timeout_s=2.0) as sim:
                 st = sim.call("status")
-            summary["sim_cell_at_failure"] = {
-                **{k: st[k] for k in ("fell_behind", "resyncs", "lag_s", "tick_work_max_s", "cpu_fraction")},
-                "sync_spread_us_max": st["sync_spread_us"].get("max"),
-                "syncs_retimed": st["socketcand"].get("syncs_retimed", 0)}
+            summary["sim_cell_at_failure"] = {**sim_cell_figures(st),
+                                              "sync_spread_us_max": st["sync_spread_us"].get("max")}
             print(f"weldctl demo: simulated cell at failure: {json.dumps(summary['sim_cell_at_failure'])}",
                   file=sys.stderr)
         except (WeldctlError, OSError, KeyError, TypeError):
