@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from weldctl.errors import ConfigError
 from weldctl.paths import DEFAULT_CELL
-from weldctl.schema import Context, choice, num, parse, sub, text, vec
+from weldctl.schema import Context, Spec, choice, num, parse, sub, text, vec
 
 PI = math.pi
 # Worst-case bit-stuffed standard CAN frame with n data bytes: 55 + 10 n bits (PROTOCOLS.md section 2).
@@ -200,6 +200,8 @@ class Loop:
     max_correction_speed: tuple[float, ...] = vec(6, 0.0, 10.0, default=(0.01, 0.01, 0.01, 0.1, 0.1, 0.1),
                                                   unit="m/s or rad/s",
                                                   help="clamp on the correction's rate (see impedance.py)")
+    K: tuple[float, ...] = vec(6, 0.0, 1e7, default=(0.0,) * 6, unit="N/m or N m/rad",
+                               help="spring back to the plan (the outer loop's: no drift on a bias)")
 
     def check(self, ctx: Context, path: str) -> None:
         for i, (m, b) in enumerate(zip(self.M, self.B, strict=True)):
@@ -210,6 +212,49 @@ class Loop:
         """sigma < lambda B / (M + lambda B) on every compliant axis (SPEC section 6)."""
         bounds = [lambda_s * b / (m + lambda_s * b) for m, b in zip(self.M, self.B, strict=True) if b > 0]
         return min(bounds) if bounds else 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Schedule:
+    """The inner loop's gains from the stiffness identified at engage (weldctl/control/schedule.py)."""
+
+    enabled: bool = True
+    phase_margin_min_deg: float = num(10.0, 89.0, default=45.0, unit="deg")
+    gain_margin_min_db: float = num(1.0, 40.0, default=6.0, unit="dB")
+    crossover_max_hz: float = num(0.1, 100.0, default=8.0, unit="Hz", help="the schedule never goes faster")
+    crossover_min_hz: float = num(0.01, 50.0, default=0.5, unit="Hz",
+                                  help="slower than this the loops cannot hold the press: no safe gains")
+    mass_ratio: float = num(0.5, 100.0, default=4.0, help="the admittance pole B/M over the crossover")
+    integral_ratio: float = num(0.0, 2.0, default=0.25, help="the adaptive integral gain sigma/T over the crossover")
+    extra_delay_cycles: int = num(0, 7, default=0, help="force-reading delay beyond the drive's one-period latch")
+    stiffness_min_n_m: float = num(10.0, 1e9, default=1e3, unit="N/m", help="softest press chain accepted")
+    stiffness_max_n_m: float = num(10.0, 1e9, default=1e6, unit="N/m",
+                                   help="stiffest press chain accepted; the engage gains are safe up to it")
+    lateral_ratio: float = num(0.01, 100.0, default=1.0,
+                               help="lateral over press stiffness of the chain (not excited: from the design)")
+    engage_safety: float = num(1.0, 10.0, default=1.5,
+                               help="the engage lowers the damping only to this factor over the estimate")
+    grasp_compliance_share: float = num(0.0, 1.0, default=0.5,
+                                        help="robot 1's grasp's share of the identified chain compliance: it "
+                                             "replaces control.grasp_compliance_m_n in the torch's deflection term")
+    identify_min_rise_n: float = num(0.05, 100.0, default=0.2, unit="N",
+                                     help="the force must rise this much during the ramp to identify")
+
+    def check(self, ctx: Context, path: str) -> None:
+        if not self.crossover_min_hz < self.crossover_max_hz:
+            ctx.fail(f"{path}.crossover_min_hz", f"= {self.crossover_min_hz} must be below crossover_max_hz = "
+                     f"{self.crossover_max_hz} Hz")
+        if not self.stiffness_min_n_m < self.stiffness_max_n_m:
+            ctx.fail(f"{path}.stiffness_min_n_m", f"= {self.stiffness_min_n_m} must be below stiffness_max_n_m = "
+                     f"{self.stiffness_max_n_m} N/m")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ForceStep:
+    """One point of the internal-force profile: from seam fraction `at` on, ramp to `force_n` at `rate_n_s`."""
+
+    at: float = num(0.0, 1.0, help="fraction of the seam (0 start, 1 end)")
+    force_n: float = num(-1000.0, 1000.0, unit="N", help="press force (internal force along z_m)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -234,8 +279,27 @@ class Control:
     deflection_filter_hz: float = num(0.1, 1000.0, default=5.0, unit="Hz",
                                       help="corner of each of the two low-pass stages on robot 1's force "
                                            "behind the torch's grasp-deflection term")
+    schedule: Schedule = sub(Schedule)
+    tension_clamped: bool = field(default=False, metadata={"spec": Spec(
+        help="the workpiece is clamped for tension: a pulling (negative) or zero press setpoint is allowed")})
+    h_int_profile: tuple[ForceStep, ...] = field(default=(), metadata={"spec": Spec(
+        help="press force over the seam; empty: h_int_des[2] throughout")})
+    h_int_rate_n_s: float = num(0.1, 1e4, default=20.0, unit="N/s",
+                                help="the press setpoint moves at most this fast (profile steps, `set`)")
 
     def check(self, ctx: Context, path: str) -> None:
+        press = self.h_int_des[2]
+        if not self.tension_clamped and not press > 0.0:
+            ctx.fail(f"{path}.h_int_des[2]", f"= {press} must be above 0 N: a zero or pulling press separates "
+                     "the pipes (set control.tension_clamped = true if the workpiece is clamped for tension)")
+        last = -1.0
+        for i, st in enumerate(self.h_int_profile):
+            if not st.at > last:
+                ctx.fail(f"{path}.h_int_profile[{i}].at", f"= {st.at} must be above the previous step's {last}")
+            last = st.at
+            if not self.tension_clamped and not st.force_n > 0.0:
+                ctx.fail(f"{path}.h_int_profile[{i}].force_n", f"= {st.force_n} must be above 0 N (a pulling "
+                         "or zero press; set control.tension_clamped = true if the workpiece is clamped)")
         for name in ("outer", "inner"):
             loop: Loop = getattr(self, name)
             bound = loop.sigma_bound(self.lambda_s)
@@ -323,6 +387,7 @@ class Plant:
     step_s: float = num(1e-5, 0.001, default=0.0005, unit="s")
     gripper_mass_kg: float = num(0.0, 50.0, default=0.8, unit="kg", help="gripper mass below each wrist sensor")
     gripper_com_m: tuple[float, ...] = vec(3, -1.0, 1.0, default=(0.0, 0.0, 0.08), unit="m", help="in the flange")
+    force_delay_cycles: int = num(0, 16, default=0, help="lockstep: the F/T readings arrive this many cycles late")
 
 
 @dataclass(frozen=True, kw_only=True)

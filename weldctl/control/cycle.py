@@ -25,6 +25,7 @@ from weldctl.control.impedance import (
     ImpedanceGains,
     ImpedanceState,
 )
+from weldctl.control.schedule import InnerSchedule, inner_schedule
 from weldctl.control.wrench import grasp_matrix, newton_euler, v_sharp, w_dagger
 from weldctl.errors import ConfigError
 from weldctl.planning.chain import CellKinematics, inv_T
@@ -42,15 +43,22 @@ IK_ITERATIONS = K.IK_ITERATIONS
 IK_TOLERANCE = K.IK_TOLERANCE
 
 
-def loop_gains(cell: Cell) -> CoordinationGains:
+def loop_gains(cell: Cell, schedule: InnerSchedule | None = None) -> CoordinationGains:
+    """The loops' gains from the config; with a schedule, the inner loop's translations take its engage
+    gains (weldctl/control/schedule.py) instead of control.inner's M, B, sigma."""
     c = cell.control
 
-    def g(loop, where):
-        return ImpedanceGains(M=loop.M, B=loop.B, sigma=loop.sigma, lambda_s=c.lambda_s,
+    def g(loop, where, M=None, B=None, sigma=None):
+        return ImpedanceGains(M=loop.M if M is None else M, B=loop.B if B is None else B,
+                              sigma=loop.sigma if sigma is None else sigma, lambda_s=c.lambda_s,
                               max_correction=loop.max_correction, max_integral=loop.max_integral, where=where,
-                              max_correction_speed=loop.max_correction_speed)
+                              max_correction_speed=loop.max_correction_speed, K=loop.K)
 
-    return CoordinationGains(outer=g(c.outer, "control.outer"), inner=g(c.inner, "control.inner"))
+    if schedule is not None and schedule.c_id[K.CID_ON] != 0.0:
+        inner = g(c.inner, "control.inner", schedule.engage_M, schedule.engage_B, schedule.engage_sigma)
+    else:
+        inner = g(c.inner, "control.inner")
+    return CoordinationGains(outer=g(c.outer, "control.outer"), inner=inner)
 
 
 def lowpass_coefficients(corner_hz: float, period_s: float, where: str) -> np.ndarray:
@@ -188,7 +196,8 @@ class Controller:
         self.cell, self.kin = cell, kin
         self.mode = mode or cell.control.mode
         self.period_s = cell.scheduler.period_s
-        self.gains = loop_gains(cell)
+        self.schedule = inner_schedule(cell)
+        self.gains = loop_gains(cell, self.schedule if self.mode != "none" else None)
         self.gravity = gravity
         body = workpiece_body(cell.workpiece)
         self.com_m = body.com_m
@@ -341,13 +350,19 @@ class Controller:
             return
         for l_, g in enumerate((self._gains.outer, self._gains.inner)):
             at = K.C_GAIN + K.GAIN_STRIDE * l_
-            for off, arr in ((K.GAIN_A, g.a), (K.GAIN_ZOH, g.zoh_gain), (K.GAIN_SOB, g.sigma_over_B),
-                             (K.GAIN_PHIMAX, g.phi_max), (K.GAIN_RIGID, g.rigid), (K.GAIN_B, g.B),
+            for off, arr in ((K.GAIN_A, g.a), (K.GAIN_SIGMA, g.sigma), (K.GAIN_MAXINT, g.max_integral),
+                             (K.GAIN_RIGID, g.rigid), (K.GAIN_B, g.B), (K.GAIN_K, g.K),
                              (K.GAIN_MAXC, g.max_correction), (K.GAIN_KNEE, g.sat_knee),
                              (K.GAIN_END, g.sat_end), (K.GAIN_INVW, g.sat_inv_w),
                              (K.GAIN_VMAX, g.max_correction_speed)):
                 C[at + off:at + off + 6] = arr
         C[K.C_LAMBDA] = self._gains.outer.lambda_s
+        sched = getattr(self, "schedule", None)
+        if sched is not None:
+            C[K.C_ID:K.C_ID + len(sched.c_id)] = sched.c_id
+            if self.mode == "none":
+                C[K.C_ID + K.CID_ON] = 0.0
+            C[K.C_ID_WC:K.C_ID_WC + K.ID_LAGS] = sched.c_id_wc
 
     def _pack_gravity(self) -> None:
         C = getattr(self, "_C", None)
@@ -389,13 +404,35 @@ class Controller:
             raise ConfigError(f"control mode = {value!r} must be one of {', '.join(K.MODE_CODES)}")
         self._mode = value
         self._mode_code = K.MODE_CODES[value]
+        if getattr(self, "schedule", None) is not None and getattr(self, "_C", None) is not None:
+            self.gains = loop_gains(self.cell, self.schedule if value != "none" else None)
 
     def set_gravity(self, gravity: tuple[GravityModel, GravityModel]) -> None:
         """New wrist-sensor models (a calibration loaded while no force loop runs)."""
         self.gravity = tuple(gravity)
 
-    def new_state(self) -> CycleState:
+    def identification(self, s: CycleState) -> dict:
+        """What the engage identified and the inner loop's live gains (plain values: status, telemetry)."""
+        o = s._s[K.S_ID_OUT:K.S_ID_OUT + 7]
+        gl = s._s[K.S_GLIVE + 18:K.S_GLIVE + 36]
+        status = int(s._i[K.I_ID_STATUS])
+        return {
+            "status": K.ID_STATUS_NAMES[status],
+            "press_stiffness_n_m": float(o[K.ID_K]), "lateral_stiffness_n_m": float(o[K.ID_K_LAT]),
+            "lag_cycles": int(o[K.ID_LAG]), "extra_delay_cycles": int(o[K.ID_EXTRA]),
+            "crossover_hz": float(o[K.ID_FC]), "force_rise_n": float(o[K.ID_RISE]),
+            "inner_B": [float(x) for x in gl[0:6]], "inner_a": [float(x) for x in gl[6:12]],
+            "inner_sigma": [float(x) for x in gl[12:18]],
+        }
+
+    def new_state(self, q_start: np.ndarray | None = None) -> CycleState:
+        """A fresh state at the weld start; q_start (18,): where the robots really are, if not on the plan's first
+        sample (the command starts there; the grasp registration, kernels.register_kernel, keeps robot 2's
+        offset, so the first cycle commands no jump)."""
         s = CycleState(self.q_plan[0])
+        if q_start is not None:
+            for at in (K.S_Q_CMD, K.S_Q_TARGET, K.S_QT_PREV, K.S_Q_LAST):
+                s._s[at:at + 18] = q_start
         s.coord.grasp.update(self.r1, self.r2)  # the grasp matrices, for split_into by the safety checks
         return s
 

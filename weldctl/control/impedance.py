@@ -15,7 +15,8 @@ from weldctl.errors import ConfigError
 #                                                 Delta_B = B Phi / e_dot: no division by a velocity)
 #   u_k     = eps_k + B Phi_k
 #   a       = exp(-lambda B / M)   (a = 0 for M = 0)
-#   v_{k+1} = a v_k + (1 - a) u_k / B            exact zero-order hold of M v' + B v = u
+#   v_{k+1} = a v_k + (1 - a) (u_k - K x_k) / B  exact zero-order hold of M v' + B v + K x = u (K: a spring
+#                                                 back to the plan, the outer loop's; 0 on the inner loop)
 #   x_{k+1} = x_k + lambda v_{k+1}               semi-implicit (averaging v destabilises it)
 #   e_{k+1} = soft_saturate(x_{k+1})             the commanded correction, |e| <= max_correction
 # An axis with M = B = 0 is rigid (pure position control on that axis).
@@ -87,6 +88,7 @@ class ImpedanceGains:
     max_integral: np.ndarray
     where: str = "impedance"
     max_correction_speed: np.ndarray | float = np.inf
+    K: np.ndarray | float = 0.0
     # derived, filled in __post_init__
     a: np.ndarray = field(init=False, repr=False)
     zoh_gain: np.ndarray = field(init=False, repr=False)
@@ -100,7 +102,7 @@ class ImpedanceGains:
     def __post_init__(self) -> None:
         w = self.where
         set_ = lambda k, v: object.__setattr__(self, k, v)
-        for name in ("M", "B", "sigma", "max_correction", "max_integral", "max_correction_speed"):
+        for name in ("M", "B", "sigma", "max_correction", "max_integral", "max_correction_speed", "K"):
             set_(name, _axes(getattr(self, name), name, w))
         set_("lambda_s", float(self.lambda_s))
         self.validate()
@@ -130,7 +132,7 @@ class ImpedanceGains:
         w = self.where
         if not (math.isfinite(self.lambda_s) and self.lambda_s > 0.0):
             raise ConfigError(f"{w}.lambda_s = {self.lambda_s} must be a positive cycle time in seconds")
-        for name in ("M", "B", "sigma"):
+        for name in ("M", "B", "sigma", "K"):
             arr = getattr(self, name)
             for i, x in enumerate(arr):
                 if not (math.isfinite(x) and x >= 0.0):
@@ -200,6 +202,7 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     s = state
     g = gains
     tmp = s._tmp
+    phi_prev = s.Phi.copy()
     if mode == "adaptive":
         if contact_ok:
             np.multiply(g.sigma_over_B, s.eps_prev, out=tmp)
@@ -212,12 +215,15 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
         return s.e
     else:
         raise ConfigError(f"impedance mode = {mode!r} must be one of {', '.join(MODES)}")
-    # v = a v + (1 - a)/B (eps + B Phi)
+    # v = a v + (1 - a)/B (eps + B Phi - K x)
     np.multiply(g.B, s.Phi, out=tmp)
     tmp += eps
+    tmp -= g.K * s.x
     tmp *= g.zoh_gain
     s.v *= g.a
     s.v += tmp
+    # conditional integration while the rate clamp holds (kernels._impedance says why)
+    np.copyto(s.Phi, phi_prev, where=np.abs(s.v) > g.max_correction_speed)
     np.clip(s.v, -g.max_correction_speed, g.max_correction_speed, out=s.v)
     np.multiply(s.v, g.lambda_s, out=tmp)
     s.x += tmp

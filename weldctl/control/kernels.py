@@ -65,9 +65,10 @@ C_P_GRASP = _c.add(6)
 C_W = _c.add(72)            # grasp matrix W (6x12)
 C_WD = _c.add(72)           # W_dagger (12x6)
 C_VS = _c.add(72)           # V# (6x12)
-C_GAIN = _c.add(132)        # loop l (0 outer, 1 inner), GAIN_STRIDE l: a, zoh, sigma/B, phi_max, rigid, B,
+C_GAIN = _c.add(132)        # loop l (0 outer, 1 inner), GAIN_STRIDE l: a, sigma, max_integral, rigid, B, K,
 #                             max_correction, the soft saturation's knee, end and 1/(end - knee), and the rate
-#                             limit max_correction_speed (impedance.py)
+#                             limit max_correction_speed (impedance.py). a, sigma and B are the loop's gains at
+#                             the engage; the live ones (gain schedule) are in S_GLIVE.
 C_LAMBDA = _c.add(1)
 C_T_TCP_OBJ = _c.add(32)    # robot 1 and 2 TCP in m
 C_COMPLIANCE = _c.add(3)
@@ -82,10 +83,24 @@ C_RAMP_RELEASE = _c.add(1)
 C_T_OBJ_TCP1 = _c.add(16)
 C_WF = _c.add(2)            # the wrench filter (one bilinear first-order stage): pole p, input gain g
 C_DF = _c.add(2)            # the grasp-deflection filter (two such stages in cascade): p, g
+ID_LAGS = 8                 # the identification's lag search: 0..ID_LAGS-1 cycles
+C_ID = _c.add(12)           # the identification's switches and bounds (CID_*)
+C_ID_WC = _c.add(ID_LAGS)   # the scheduled crossover (rad/s) per extra delay
 C_SIZE = _c.size
-GAIN_A, GAIN_ZOH, GAIN_SOB, GAIN_PHIMAX, GAIN_RIGID, GAIN_B, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW, \
+GAIN_A, GAIN_SIGMA, GAIN_MAXINT, GAIN_RIGID, GAIN_B, GAIN_K, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW, \
     GAIN_VMAX = (6 * i for i in range(11))
 GAIN_STRIDE = 66
+
+# The identification at engage and the gain schedule (docs/THEORY.md, loop model; weldctl/control/schedule.py):
+# C_ID holds its switches and bounds, C_ID_WC the scheduled crossover (rad/s) for 0..ID_LAGS-1 extra cycles of
+# delay (0: no safe crossover), C_ID_SHAPE per loop the schedule's mass and integral ratios.
+(CID_ON, CID_K_MIN, CID_K_MAX, CID_SAFETY, CID_DH_MIN, CID_LAT_RATIO, CID_LAG_BASE, CID_EXTRA_CFG,
+ CID_MASS_RATIO, CID_INT_RATIO, CID_N_MIN, CID_SHARE) = range(12)
+CID_SIZE = 12
+# Identification status (I_ID_STATUS): what the engage found; the weld may start only on ID_OK (or ID_OFF).
+ID_OFF, ID_RUNNING, ID_OK, ID_NO_EXCITATION, ID_ABOVE_RANGE, ID_BELOW_RANGE, ID_DELAY, ID_SIGN = range(8)
+ID_STATUS_NAMES = ("off", "running", "ok", "no excitation", "stiffness above range", "stiffness below range",
+                   "delay too long", "negative stiffness")
 
 # ---------------------------------------------------------------------------------------- plan P (rows)
 _p = _Layout()
@@ -140,14 +155,25 @@ S_STOP_TT = _s.add(1)
 S_H_FILT = _s.add(12)       # h_meas low-passed (what the force loops see), robot-on-object, frame m
 S_H_FILT_IN = _s.add(12)    # the filter's last input (the bilinear stage's state)
 S_DEFL = _s.add(12)         # robot 1's force through the two deflection stages: y1, x1_prev, y2, x2_prev (3 each)
+S_GLIVE = _s.add(36)        # loop l: the live B, a, sigma (6 each), 18 l (copied from C's engage gains on entry)
+S_ID_SUMS = _s.add(6 * ID_LAGS)  # lag d: n, sum x, sum y, sum xx, sum xy, sum yy (x: squeeze d cycles ago)
+S_ID_RING = _s.add(ID_LAGS)      # the inner loop's press correction, newest first
+# the result: press stiffness (N/m), lag (cycles), extra delay (cycles), crossover (Hz), the force at the start
+# (N), its rise (N), lateral stiffness assumed (N/m)
+S_ID_OUT = _s.add(7)
+ID_K, ID_LAG, ID_EXTRA, ID_FC, ID_Y0, ID_RISE, ID_K_LAT = range(7)
+S_COMPL = _s.add(3)         # robot 1's grasp compliance in frame m (m/N): C's, or from the identified stiffness
+S_REG = _s.add(3)           # the grasp registration: robot 2's TCP from its plan at the weld's first cycle, frame m
 S_SIZE = _s.size
 LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS, LOOP_X = 0, 6, 12, 18, 24
 LOOP_SIZE = 30
 
 # ---------------------------------------------------------------------------------------- int state I
 (I_PHASE, I_PREV_PHASE, I_K, I_K_SOLVED, I_IK_FAILURES, I_LIMITED, I_CONTACT_OK, I_BLIND, I_FALLBACK,
- I_PRIMED) = range(10)
-I_SIZE = 10
+ I_PRIMED, I_GLIVE, I_ID_STATUS, I_ID_N, I_REG) = range(14)
+I_SIZE = 14
+# A registration larger than this (m) is not a grasp error but robots away from the plan: it is not applied.
+REG_MAX_M = 0.01
 
 
 # ======================================================================================== small algebra
@@ -322,6 +348,46 @@ def _se3_interp(A, a, B, b, f, dst, d):
 
 # ======================================================================================== estimate
 @numba.njit(cache=True)
+def register_kernel(C, S, q_fb):
+    """The closed chain as the grasps made it: robot 2's TCP in the object frame robot 1's TCP implies, less its
+    planned place (S_REG, frame m). A base calibration error puts the two grasps a few mm from where the
+    nominal model has them; commanding the plan from there would load the workpiece by that much at the
+    first cycle (at 3e4 N/m, 3 mm is 90 N), so robot 2's goals keep the registered offset and the force loops
+    see only what changes along the weld (the error turning with the workpiece)."""
+    o = S_SCRATCH + 24
+    R = S[o:o + 9].reshape((3, 3))
+    p = S[o + 9:o + 12]
+    F = S[o + 12:o + 28]
+    W = S[o + 28:o + 44]
+    T1 = S[o + 44:o + 60]
+    T2 = S[o + 60:o + 76]
+    for i in range(2):
+        fk_poe(C, i, q_fb, 6 * i, R, p)
+        for r in range(3):
+            for c in range(3):
+                F[4 * r + c] = R[r, c]
+            F[4 * r + 3] = p[r]
+        F[12], F[13], F[14], F[15] = 0.0, 0.0, 0.0, 1.0
+        _mat4(C, C_T_BASE_W + 16 * i, F, 0, W, 0)
+        if i == 0:
+            _mat4(W, 0, C, C_T_TCP_FL, T1, 0)
+        else:
+            _mat4(W, 0, C, C_T_TCP_FL + 16, T2, 0)
+    # the object where robot 1 holds it: T_obj = T1 T_obj_tcp1; robot 2's TCP position in it
+    _mat4(T1, 0, C, C_T_OBJ_TCP1, W, 0)
+    big = 0.0
+    for r in range(3):
+        d = 0.0
+        for c in range(3):
+            d += W[4 * c + r] * (T2[4 * c + 3] - W[4 * c + 3])
+        S[S_REG + r] = d - C[C_T_TCP_OBJ + 16 + 4 * r + 3]
+        big = max(big, abs(S[S_REG + r]))
+    if big > REG_MAX_M:
+        for r in range(3):
+            S[S_REG + r] = 0.0
+
+
+@numba.njit(cache=True)
 def estimate_kernel(C, S, ft, q_fb):
     """Gravity-compensated wrenches at the grasps, frame m, robot-on-object, into S[S_H_MEAS:+12]."""
     R = S[S_SCRATCH:S_SCRATCH + 9].reshape((3, 3))
@@ -437,37 +503,86 @@ def filter_kernel(C, S, I):
 
 
 @numba.njit(cache=True)
+def _glive_sync(C, S, I):
+    """The live gains are C's (the fixed gains, which `set` may change), except the inner loop's while the
+    schedule runs: those start as C's engage design and then follow the identification."""
+    if I[I_ID_STATUS] != ID_OK:
+        for a in range(3):
+            S[S_COMPL + a] = C[C_COMPLIANCE + a]
+    scheduled = C[C_ID + CID_ON] != 0.0 and I[I_GLIVE] != 0
+    for l_ in range(1 if scheduled else 2):
+        g = C_GAIN + GAIN_STRIDE * l_
+        o = S_GLIVE + 18 * l_
+        for a in range(6):
+            S[o + a] = C[g + GAIN_B + a]
+            S[o + 6 + a] = C[g + GAIN_A + a]
+            S[o + 12 + a] = C[g + GAIN_SIGMA + a]
+    I[I_GLIVE] = 1
+
+
+@numba.njit(cache=True)
+def _set_live_gain(C, S, loop, a, B, wc):
+    """New live gains on one axis for crossover wc (rad/s), bumpless: the integral force B Phi is kept."""
+    o = S_GLIVE + 18 * loop
+    B_old = S[o + a]
+    if B <= 0.0 or B_old <= 0.0:
+        return
+    st = S_LOOP + LOOP_SIZE * loop
+    # The integral restarts: what it gathered while the engage loop was slow (on a soft chain, ~400 times slower
+    # than the scheduled one) is wind-up, and kept as an integral force it overshoots the press by ~10 N.
+    S[st + LOOP_PHI + a] = 0.0
+    S[o + a] = B
+    S[o + 6 + a] = math.exp(-C[C_LAMBDA] * C[C_ID + CID_MASS_RATIO] * wc)
+    S[o + 12 + a] = C[C_LAMBDA] * C[C_ID + CID_INT_RATIO] * wc
+
+
+@numba.njit(cache=True)
 def _impedance(C, S, loop, eps_at, mode, contact_ok):
-    """impedance_step of loop 0 (outer) or 1 (inner) on the error S[eps_at:+6], state in S[S_LOOP + LOOP_SIZE l]."""
+    """impedance_step of loop 0 (outer) or 1 (inner) on the error S[eps_at:+6], state in S[S_LOOP + LOOP_SIZE l],
+    live gains in S[S_GLIVE + 18 l] (B, a, sigma; the rest from C)."""
     g = C_GAIN + GAIN_STRIDE * loop
     st = S_LOOP + LOOP_SIZE * loop
+    gl = S_GLIVE + 18 * loop
     lam = C[C_LAMBDA]
     if mode == MODE_NONE:
         for a in range(LOOP_SIZE):
             S[st + a] = 0.0
         return
     for a in range(6):
+        rigid = C[g + GAIN_RIGID + a] != 0.0
+        B = S[gl + a]
+        a_zoh = S[gl + 6 + a]
+        if rigid:
+            B = 1.0
+        zoh = 0.0 if rigid else (1.0 - a_zoh) / B
         phi = S[st + LOOP_PHI + a]
+        phi_prev = phi
         if mode == MODE_ADAPTIVE:
             if contact_ok:
-                phi += C[g + GAIN_SOB + a] * S[st + LOOP_EPS + a]
-                pm = C[g + GAIN_PHIMAX + a]
+                sob = 0.0 if rigid else S[gl + 12 + a] / B
+                phi += sob * S[st + LOOP_EPS + a]
+                pm = 0.0 if rigid else C[g + GAIN_MAXINT + a] / B
                 phi = min(max(phi, -pm), pm)
         else:
             phi = 0.0
         S[st + LOOP_PHI + a] = phi
         eps = S[eps_at + a]
-        u = (C[g + GAIN_B + a] * phi + eps) * C[g + GAIN_ZOH + a]
-        v = S[st + LOOP_V + a] * C[g + GAIN_A + a] + u
+        x_prev = S[st + LOOP_X + a]
+        u = (S[gl + a] * phi + eps - C[g + GAIN_K + a] * x_prev) * zoh
+        v = S[st + LOOP_V + a] * a_zoh + u
         vmax = C[g + GAIN_VMAX + a]
+        if abs(v) > vmax:
+            # conditional integration: while the rate clamp holds the correction, the integral must not wind up
+            # (on a soft chain the clamp sets the force rate, 10 mm/s x 2.4e3 N/m = 24 N/s, and a wound-up
+            # integral then overshoots the press by ~8 N)
+            S[st + LOOP_PHI + a] = phi_prev
         v = min(max(v, -vmax), vmax)
-        x = S[st + LOOP_X + a] + v * lam
+        x = x_prev + v * lam
         end = C[g + GAIN_END + a]
         if abs(x) > end:
             v = 0.0
         x = min(max(x, -end), end)
         e = soft_saturate(x, C[g + GAIN_KNEE + a], end, C[g + GAIN_INVW + a], C[g + GAIN_MAXC + a])
-        rigid = C[g + GAIN_RIGID + a] != 0.0
         if rigid:
             x = 0.0
             e = 0.0
@@ -482,12 +597,142 @@ def _impedance(C, S, loop, eps_at, mode, contact_ok):
 
 
 @numba.njit(cache=True)
+def _id_reset(C, S, I):
+    """A new engage: the engage gains again (safe for the stiffest chain in range), fresh sums."""
+    for l_ in range(2):
+        o = S_GLIVE + 18 * l_
+        g = C_GAIN + GAIN_STRIDE * l_
+        for a in range(6):
+            B0 = C[g + GAIN_B + a]
+            if S[o + a] > 0.0 and B0 > 0.0:
+                S[S_LOOP + LOOP_SIZE * l_ + LOOP_PHI + a] *= S[o + a] / B0
+            S[o + a] = B0
+            S[o + 6 + a] = C[g + GAIN_A + a]
+            S[o + 12 + a] = C[g + GAIN_SIGMA + a]
+    for a in range(6 * ID_LAGS + ID_LAGS + 7):
+        S[S_ID_SUMS + a] = 0.0
+    I[I_ID_N] = 0
+    I[I_ID_STATUS] = ID_RUNNING if C[C_ID + CID_ON] != 0.0 else ID_OFF
+
+
+@numba.njit(cache=True)
+def _id_fit(S, d):
+    """Affine least squares of the force on the squeeze d cycles before: (slope, residual variance per sample)."""
+    o = S_ID_SUMS + 6 * d
+    n = S[o]
+    if n < 3.0:
+        return 0.0, 1e300
+    mx, my = S[o + 1] / n, S[o + 2] / n
+    sxx = S[o + 3] - n * mx * mx
+    sxy = S[o + 4] - n * mx * my
+    syy = S[o + 5] - n * my * my
+    if sxx <= 0.0:
+        return 0.0, 1e300
+    k = sxy / sxx
+    return k, max(syy - k * sxy, 0.0) / n
+
+
+@numba.njit(cache=True)
+def _id_best(S):
+    """The lag whose fit leaves the least residual, and its slope."""
+    best_d, best_k, best_r = 0, 0.0, 1e301
+    for d in range(ID_LAGS):
+        k, r = _id_fit(S, d)
+        if r < best_r:
+            best_d, best_k, best_r = d, k, r
+    return best_d, best_k
+
+
+@numba.njit(cache=True)
+def _id_schedule(C, S, k_press, wc, safety):
+    """Inner-loop B on the press and lateral translations for stiffness k_press x safety at crossover wc;
+    provisional calls (safety > 1) only ever raise the crossover towards the identified plant."""
+    final = safety == 1.0
+    for a in range(3):
+        if C[C_GAIN + GAIN_STRIDE + GAIN_RIGID + a] != 0.0:
+            continue
+        k = k_press if a == 2 else k_press * C[C_ID + CID_LAT_RATIO]
+        B = k * safety / wc
+        B_floor = C[C_ID + CID_K_MIN] / wc
+        B = max(B, B_floor)
+        o = S_GLIVE + 18
+        if final or B < S[o + a]:
+            _set_live_gain(C, S, 1, a, B, wc)
+
+
+@numba.njit(cache=True)
+def identify_kernel(C, S, I):
+    """One engage cycle of the press-axis identification (force against commanded squeeze): accumulate, lower
+    the inner loop's damping towards the plant as the estimate firms up, and at the end of the ramp fix the
+    gains or say why not (I_ID_STATUS). See weldctl/control/schedule.py."""
+    if I[I_ID_STATUS] != ID_RUNNING:
+        return
+    out = S_ID_OUT
+    x = S[S_LOOP + LOOP_SIZE + LOOP_E + 2]
+    y = S[S_H_INT_OBJ + 2]
+    for d in range(ID_LAGS - 1, 0, -1):
+        S[S_ID_RING + d] = S[S_ID_RING + d - 1]
+    S[S_ID_RING] = x
+    n = I[I_ID_N] + 1
+    I[I_ID_N] = n
+    if n == 1:
+        S[out + ID_Y0] = y
+    for d in range(ID_LAGS):
+        if n > d:
+            o = S_ID_SUMS + 6 * d
+            xd = S[S_ID_RING + d]
+            S[o] += 1.0
+            S[o + 1] += xd
+            S[o + 2] += y
+            S[o + 3] += xd * xd
+            S[o + 4] += xd * y
+            S[o + 5] += y * y
+    rise = y - S[out + ID_Y0]
+    S[out + ID_RISE] = rise
+    wc_cfg = C[C_ID_WC + int(C[C_ID + CID_EXTRA_CFG])]
+    excited = abs(rise) >= C[C_ID + CID_DH_MIN] and n >= C[C_ID + CID_N_MIN]
+    if S[S_RAMP] < 1.0:
+        if excited:
+            d, k = _id_best(S)
+            if k > 0.0:
+                _id_schedule(C, S, min(k, C[C_ID + CID_K_MAX]), wc_cfg, C[C_ID + CID_SAFETY])
+        return
+    # the ramp is complete: decide
+    d, k = _id_best(S)
+    extra = max(0, d - int(C[C_ID + CID_LAG_BASE] + 0.5))
+    S[out + ID_K] = k
+    S[out + ID_LAG] = d
+    S[out + ID_EXTRA] = extra
+    wc = min(wc_cfg, C[C_ID_WC + min(extra, ID_LAGS - 1)])
+    S[out + ID_FC] = wc / (2.0 * math.pi)
+    S[out + ID_K_LAT] = k * C[C_ID + CID_LAT_RATIO]
+    if not excited:
+        I[I_ID_STATUS] = ID_NO_EXCITATION
+    elif k <= 0.0:
+        I[I_ID_STATUS] = ID_SIGN
+    elif k > C[C_ID + CID_K_MAX]:
+        I[I_ID_STATUS] = ID_ABOVE_RANGE
+    elif k < C[C_ID + CID_K_MIN]:
+        I[I_ID_STATUS] = ID_BELOW_RANGE
+    elif wc <= 0.0:
+        I[I_ID_STATUS] = ID_DELAY
+    else:
+        _id_schedule(C, S, k, wc, 1.0)
+        I[I_ID_STATUS] = ID_OK
+        # robot 1's share of the chain's compliance moves the torch with its grasp (see Controller.__init__)
+        for a in range(3):
+            ka = k if a == 2 else k * C[C_ID + CID_LAT_RATIO]
+            S[S_COMPL + a] = C[C_ID + CID_SHARE] / ka
+
+
+@numba.njit(cache=True)
 def update_kernel(C, P, S, I, mode, n_samples):
     """Phase bookkeeping, desired wrenches, both impedance loops and the corrected TCP goals (T_tcp_cmd).
 
     In STOPPING the caller has advanced the stop (k, stop times, the plan at k_frac) before this call.
     """
     filter_kernel(C, S, I)
+    _glive_sync(C, S, I)
     phase = I[I_PHASE]
     if phase != I[I_PREV_PHASE]:
         # Bumpless transfer (see Controller.update), from what the loops see (the filtered wrenches)
@@ -495,6 +740,7 @@ def update_kernel(C, P, S, I, mode, n_samples):
             _split(C, S, S_H_FILT)
             for a in range(6):
                 S[S_H_INT_START + a] = S[S_H_INT_OBJ + a]
+            _id_reset(C, S, I)
         elif phase == STOPPING:
             for a in range(6):
                 S[S_H_INT_STOP0 + a] = S[S_H_INT_DES + a]
@@ -537,6 +783,8 @@ def update_kernel(C, P, S, I, mode, n_samples):
             S[S_EPS_I + a] = S[S_H_INT_DES + a] - S[S_H_INT_OBJ + a]
         _impedance(C, S, 0, S_EPS_E, m, contact_ok)
         _impedance(C, S, 1, S_EPS_I, m, contact_ok)
+        if phase == ENGAGING and m != MODE_NONE:
+            identify_kernel(C, S, I)
         for a in range(6):
             d = S[S_LOOP + LOOP_SIZE + LOOP_E + a]
             S[S_CORR_R1 + a] = d * 0.5
@@ -578,6 +826,8 @@ def update_kernel(C, P, S, I, mode, n_samples):
         _mat4(S, T, C, C_T_TCP_OBJ + 16 * i, S, G)
         cr = S_CORR_R1 if i == 0 else S_CORR_R2
         x, y, z = S[cr], S[cr + 1], S[cr + 2]
+        if i == 1:
+            x, y, z = x + S[S_REG], y + S[S_REG + 1], z + S[S_REG + 2]
         S[G + 3] += S[T] * x + S[T + 1] * y + S[T + 2] * z
         S[G + 7] += S[T + 4] * x + S[T + 5] * y + S[T + 6] * z
         S[G + 11] += S[T + 8] * x + S[T + 9] * y + S[T + 10] * z
@@ -586,9 +836,9 @@ def update_kernel(C, P, S, I, mode, n_samples):
     for a in range(16):
         S[H + a] = S[T + a]
     # Its grasp deflection from the low-passed force (S_DEFL's second stage, see Controller.__init__).
-    d0 = S[S_CORR_R1] - S[S_DEFL + 6] * C[C_COMPLIANCE]
-    d1 = S[S_CORR_R1 + 1] - S[S_DEFL + 7] * C[C_COMPLIANCE + 1]
-    d2 = S[S_CORR_R1 + 2] - S[S_DEFL + 8] * C[C_COMPLIANCE + 2]
+    d0 = S[S_CORR_R1] - S[S_DEFL + 6] * S[S_COMPL]
+    d1 = S[S_CORR_R1 + 1] - S[S_DEFL + 7] * S[S_COMPL + 1]
+    d2 = S[S_CORR_R1 + 2] - S[S_DEFL + 8] * S[S_COMPL + 2]
     _rot_vec_add(S, H, d0, d1, d2)
     if phase == STOPPING:
         _mat4(S, H, S, S_T_TORCH_PLAN, S, S_T_TCP_CMD + 32)
@@ -875,6 +1125,11 @@ def interpolate_kernel(C, P, S, I):
 def cycle_kernel(C, P, S, I, ft, q_fb, mode, n_samples):
     """estimate + update + solve, and interpolate unless a robot needs the analytic IK (then the caller
     finishes the solve and interpolates). Returns the fallback mask. Not for STOPPING (see Controller.step)."""
+    if I[I_REG] == 0:
+        # once per weld state; pure position control (mode none, the paper's comparison) keeps the plan as is
+        if mode != MODE_NONE:
+            register_kernel(C, S, q_fb)
+        I[I_REG] = 1
     estimate_kernel(C, S, ft, q_fb)
     update_kernel(C, P, S, I, mode, n_samples)
     mask = solve_kernel(C, P, S, I)
@@ -922,9 +1177,9 @@ def torch_error_kernel(C, P, S, I, q_fb, T_torch_plan_stop):
     _mat4(T1, 0, C, C_T_OBJ_TCP1, T_obj, 0)
     # the deflection the command follows (the filtered one): against the raw reading, a sensor drifting at
     # 200 N/s would put the expected torch ~1 mm ahead of the command within the filter's ~60 ms lag
-    c0 = S[S_DEFL + 6] * C[C_COMPLIANCE]
-    c1 = S[S_DEFL + 7] * C[C_COMPLIANCE + 1]
-    c2 = S[S_DEFL + 8] * C[C_COMPLIANCE + 2]
+    c0 = S[S_DEFL + 6] * S[S_COMPL]
+    c1 = S[S_DEFL + 7] * S[S_COMPL + 1]
+    c2 = S[S_DEFL + 8] * S[S_COMPL + 2]
     po = S[o + 76:o + 79]
     for i in range(3):
         po[i] = T_obj[4 * i + 3] - (T_obj[4 * i] * c0 + T_obj[4 * i + 1] * c1 + T_obj[4 * i + 2] * c2)

@@ -7,9 +7,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from weldctl.control import kernels as K
 from weldctl.control.cycle import DONE, ENGAGING, HOLD, PHASE_NAMES, RELEASING, WELDING, Controller, CycleInputs
 from weldctl.errors import PlanningError
 from weldctl.planning.plan import Plan, Planner
+from weldctl.runtime import safety
+from weldctl.runtime.safety import Limits, MonitorState, Trip
 from weldctl.runtime.telemetry import TelemetryWriter
 from weldctl.scenario import Scenario
 from weldctl.schema import to_plain
@@ -78,6 +81,9 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
         return scenario.disturbance_world(t_s - t_weld0)
 
     q0 = robot2_start_on_true_base(planner, scenario, plan.q[0])
+    if ctrl.mode != "none":
+        # the controller takes over the held workpiece where the grasps put it (see Controller.new_state)
+        state = ctrl.new_state(q0)
     def disturbance_batch(t_s: np.ndarray) -> np.ndarray:
         return scenario.disturbance_world_batch(t_s - t_weld0)
 
@@ -88,30 +94,100 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
     fresh = np.zeros(2, bool)
     inp = CycleInputs(ft, fresh, encoder_quantise(plant.q_fb_rad, counts))
     schedule = [(HOLD, hold_n), (ENGAGING, engage_n), (WELDING, weld_n), (RELEASING, release_n)]
-    rec = Recorder(total_cycles)
+    # The daemon's monitors (one implementation: weldctl.runtime.safety) on what the controller sees, and the
+    # plant's truth, which only a simulation knows (a base calibration error is invisible to the feedback
+    # torch estimate), against the same limits. A trip stops every robot along the path as the daemon would;
+    # with --control none (the paper's comparison) the monitors report what they would have tripped instead.
+    lim = Limits.from_cell(cell)
+    mon = MonitorState(lim)
+    mon.reset_commands(state.q_cmd)
+    enforce = ctrl.mode != "none"
+    trips: list[dict] = []
+    tripped: dict | None = None
+    stop_cycles_max = int(round((cell.safety.stop_decel_s + 1.0) / period))
+    rec = Recorder(total_cycles + stop_cycles_max + 1)
     q_prev = state.q_cmd.copy()
     t = 0.0
     cycle = 0
     wall0 = time.perf_counter()
     total = sum(n for _, n in schedule)
+    delay_n = cell.plant.force_delay_cycles
+    ft_line = [np.zeros((2, 6)) for _ in range(delay_n + 1)]
+    fresh_line = [np.zeros(2, bool) for _ in range(delay_n + 1)]
+
+    def one_cycle() -> None:
+        nonlocal t, cycle
+        for i in range(2):
+            smp = plant.sensor_sample(i)
+            fresh_line[-1][i] = smp is not None
+            if smp is not None:
+                ft_line[-1][i, :3], ft_line[-1][i, 3:] = smp.force_n, smp.torque_nm
+        # the readings the controller gets: delay_n cycles old (plant.force_delay_cycles)
+        ft[:] = ft_line[0]
+        fresh[:] = fresh_line[0]
+        if delay_n:
+            ft_line.append(ft_line.pop(0))
+            ft_line[-1][:] = ft_line[-2]
+            fresh_line.append(fresh_line.pop(0))
+        inp.q_fb_rad = encoder_quantise(plant.q_fb_rad, counts)
+        c0 = time.perf_counter_ns()
+        q_cmd = ctrl.step(state, inp)
+        compute_us = (time.perf_counter_ns() - c0) / 1000.0
+        rec.add(t, state, ctrl, plant, inp, compute_us)
+        # As a CSP drive: the target ramps from the last one over the interpolation period.
+        plant.step(t, q_cmd, period, ramp_from=q_prev)
+        q_prev[:] = q_cmd
+        t = round(t + period, 9)
+        cycle += 1
+
+    def check() -> Trip | None:
+        out = state.coord.out
+        k = min(state.k, ctrl.n_samples - 1)
+        found = [safety.check_forces(mon, lim, state.h_meas, out.h_int_obj, out.h_ext_obj, ctrl.h_m_d[k], cycle),
+                 safety.check_command(mon, lim, state.q_cmd, cycle),
+                 safety.check_torch(lim, ctrl.torch_error_fb_m(state, inp.q_fb_rad), cycle)]
+        if state.phase == WELDING:
+            torch_true = rec.torch_true_m()
+            if torch_true > lim.max_torch_error_m:
+                found.append(Trip("torch (plant truth)", f"torch {torch_true * 1e3:.2f} mm from the true seam, limit "
+                                  f"{lim.max_torch_error_m * 1e3:.2f} mm at cycle {cycle}", torch_true,
+                                  lim.max_torch_error_m, cycle))
+        f_true = rec.internal_true_n()
+        if f_true > lim.max_internal_force_n:
+            found.append(Trip("internal force (plant truth)", f"true internal force {f_true:.1f} N above limit "
+                              f"{lim.max_internal_force_n:.1f} N at cycle {cycle}", f_true,
+                              lim.max_internal_force_n, cycle))
+        return next((x for x in found if x is not None), None)
+
     for phase, n in schedule:
+        if tripped is not None:
+            break
+        if phase == WELDING and enforce and ctrl.schedule.c_id[K.CID_ON] != 0.0:
+            ident = ctrl.identification(state)
+            if ident["status"] != "ok":
+                tripped = {"source": "identification", "message": identification_refusal(ident, cell),
+                           "value": ident["press_stiffness_n_m"], "limit": cell.control.schedule.stiffness_max_n_m,
+                           "cycle": cycle}
+                trips.append(tripped)
+                break
         state.phase = phase
         for _ in range(n):
-            for i in range(2):
-                s = plant.sensor_sample(i)
-                fresh[i] = s is not None
-                if s is not None:
-                    ft[i, :3], ft[i, 3:] = s.force_n, s.torque_nm
-            inp.q_fb_rad = encoder_quantise(plant.q_fb_rad, counts)
-            c0 = time.perf_counter_ns()
-            q_cmd = ctrl.step(state, inp)
-            compute_us = (time.perf_counter_ns() - c0) / 1000.0
-            rec.add(t, state, ctrl, plant, inp, compute_us)
-            # As a CSP drive: the target ramps from the last one over the interpolation period.
-            plant.step(t, q_cmd, period, ramp_from=q_prev)
-            q_prev[:] = q_cmd
-            t = round(t + period, 9)
-            cycle += 1
+            one_cycle()
+            trip = check()
+            if trip is not None:
+                entry = {"source": trip.source, "message": trip.message, "value": trip.value, "limit": trip.limit,
+                         "cycle": trip.cycle, "phase": PHASE_NAMES[phase]}
+                if not any(x["source"] == trip.source for x in trips):
+                    trips.append(entry)
+                if enforce:
+                    tripped = entry
+                    ctrl.begin_stop(state, cell.safety.stop_decel_s, cell.safety.safe_internal_force_n,
+                                    blind=trip.blind)
+                    for _ in range(stop_cycles_max):
+                        one_cycle()
+                        if state.stop_done:
+                            break
+                    break
             if progress is not None and cycle % 200 == 0:
                 progress(cycle / total)
     wall_s = time.perf_counter() - wall0
@@ -120,9 +196,13 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
               "config": {"cell": to_plain(cell), "scenario": to_plain(spec), "source": "lockstep"}}
     records = rec.records()
     summary = summarise(records, cell.control.mode, period, cell.control.h_int_des[2])
+    summary["identification"] = ctrl.identification(state)
+    summary["schedule"] = ctrl.schedule.report()
+    summary["trips"] = trips
+    summary["stopped_by"] = tripped
     summary.update({"wall_time_s": wall_s, "realtime_factor": cycle * period / wall_s, "planning_time_s": planning_s,
                     "scenario": spec.name, "seed": spec.seed, "ik_failures": state.ik_failures})
-    return RunResult(summary, records, header, plan)
+    return RunResult(summary, records, header, plan, extra={"identification": summary["identification"]})
 
 
 def write_telemetry(path, result: RunResult) -> None:
@@ -182,6 +262,18 @@ class Recorder:
                         plant.true_wrenches_obj()), out=self._rows[i])
         self.n += 1
 
+    def torch_true_m(self) -> float:
+        """The last recorded cycle's true torch distance from the seam (m)."""
+        row, sl = self._rows[self.n - 1], self._slices
+        d = row[sl["tcp_pos_actual"]][6:9] - row[sl["_seam_point"]]
+        return float(np.sqrt(d @ d))
+
+    def internal_true_n(self) -> float:
+        """The last recorded cycle's true internal force magnitude (N)."""
+        h = self._rows[self.n - 1][self._slices["_h_true"]]
+        f = 0.5 * (h[:3] - h[6:9])
+        return float(np.sqrt(f @ f))
+
     @property
     def cols(self) -> dict[str, np.ndarray]:
         """The telemetry columns of the cycles recorded so far, in VECTORS then SCALARS order."""
@@ -195,6 +287,7 @@ class Recorder:
                 cols[key] = rows[:, sl[key]]
         sc = self._scalars[:n]
         torch = rows[:, sl["tcp_pos_actual"]][:, 6:9] - rows[:, sl["_seam_point"]]
+        cols["outer_correction"] = cols["obj_err"]  # the outer loop's correction (m, rad), issue-facing name
         cols.update({"t": sc[:, 0], "theta": sc[:, 1], "torch_err_m": np.sqrt(np.sum(torch * torch, axis=1)),
                      "contact_force_n": sc[:, 2], "compute_us": sc[:, 3]})
         return cols
@@ -216,21 +309,65 @@ class Recorder:
         return out
 
 
+def identification_refusal(ident: dict, cell) -> str:
+    """Why the weld does not start after the engage: the identified stiffness and the missing condition."""
+    sc = cell.control.schedule
+    k = ident["press_stiffness_n_m"]
+    status = ident["status"]
+    if status == "stiffness above range":
+        why = (f"above control.schedule.stiffness_max_n_m = {sc.stiffness_max_n_m:.3g} N/m: the engage gains and "
+               f"the schedule are safe only up to it")
+    elif status == "stiffness below range":
+        why = f"below control.schedule.stiffness_min_n_m = {sc.stiffness_min_n_m:.3g} N/m"
+    elif status == "no excitation":
+        why = (f"the press force rose only {abs(ident['force_rise_n']):.2f} N during the engage, below "
+               f"control.schedule.identify_min_rise_n = {sc.identify_min_rise_n} N (no contact?)")
+    elif status == "delay too long":
+        why = (f"with {ident['extra_delay_cycles']} extra cycles of delay no crossover >= "
+               f"control.schedule.crossover_min_hz = {sc.crossover_min_hz} Hz keeps the phase margin "
+               f"{sc.phase_margin_min_deg} deg and gain margin {sc.gain_margin_min_db} dB")
+    else:
+        why = status
+    return f"weld refused: identified press stiffness {k:.3g} N/m ({status}): {why}"
+
+
+def _vector_stats(err: np.ndarray, prefix: str) -> dict:
+    norm = np.linalg.norm(err, axis=1)
+    out = {f"rms_{prefix}_n": float(np.sqrt(np.mean(norm**2))), f"max_{prefix}_n": float(norm.max())}
+    for a, name in enumerate("xyz"):
+        out[f"rms_{prefix}_{name}_n"] = float(np.sqrt(np.mean(err[:, a] ** 2)))
+    return out
+
+
 def summarise(records: list[dict], mode: str, period_s: float, h_int_goal: float) -> dict:
-    """Figures over the welding phase (after the engage ramp), from the plant's true internal wrench."""
+    """Figures over the welding phase (after the engage ramp), from the plant's true internal wrench.
+
+    The internal force error is the 3D vector h_int_true[:3] - h_int_des[:3]: rms_internal_force_error_n is the RMS
+    of its norm, rms_internal_force_error_{x,y,z}_n per axis (z the press); the moment vector and the external
+    wrench the same. h_int_goal is kept for the callers' signature (the desired wrench is in each record)."""
     weld = [r for r in records if r["state"] == "welding"]
     if not weld:
         return {"control": mode, "duration_s": 0.0, "cycles": len(records)}
     h = np.array([r["h_int_true"] for r in weld])
-    err = h[:, 2] - h_int_goal
+    hd = np.array([r["h_int_des"] for r in weld])
+    err = h - hd
     torch = np.array([r["torch_err_m"] for r in weld])
-    return {
+    oc = np.array([r["outer_correction"] for r in weld])
+    ext = np.array([r["h_ext"] for r in weld]) - np.array([r["h_ext_des"] for r in weld])
+    out = {
         "control": mode,
         "duration_s": len(weld) * period_s,
         "cycles": len(records),
-        "rms_internal_force_error_n": float(np.sqrt(np.mean(err**2))),
-        "max_internal_force_error_n": float(np.abs(err).max()),
+        **_vector_stats(err[:, :3], "internal_force_error"),
+        "rms_internal_moment_error_nm": float(np.sqrt(np.mean(np.sum(err[:, 3:] ** 2, axis=1)))),
+        "max_internal_moment_error_nm": float(np.linalg.norm(err[:, 3:], axis=1).max()),
         "max_internal_force_n": float(np.linalg.norm(h[:, :3], axis=1).max()),
+        "rms_external_force_error_n": float(np.sqrt(np.mean(np.sum(ext[:, :3] ** 2, axis=1)))),
+        "rms_external_moment_error_nm": float(np.sqrt(np.mean(np.sum(ext[:, 3:] ** 2, axis=1)))),
         "rms_torch_error_m": float(np.sqrt(np.mean(torch**2))),
         "max_torch_error_m": float(torch.max()),
+        "max_outer_correction_m": float(np.abs(oc[:, :3]).max()),
     }
+    # the renamed figures keep their old spelling too: z is the press, the one figure there used to be
+    out["max_internal_force_error_z_n"] = float(np.abs(err[:, 2]).max())
+    return out

@@ -1,0 +1,164 @@
+"""`weldctl bench sweep`: the force loops in lockstep over the range of real cells (stiffness, delay, servo, noise).
+
+Every grid point runs the paper scenario (robot 2's base calibration error, the x/y disturbance, sensor noise)
+with the same [control] section, adaptive and constant, on one plan: the controller must identify the chain at
+engage and schedule its gains by itself. Prints per point the force-vector error (RMS, max), whether a
+sustained oscillation is left, the torch error, what the engage identified and the gains it chose.
+A benchmark: it prints figures and asserts nothing (tests/test_force_range.py holds a few points).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tomllib
+from dataclasses import dataclass
+
+import numpy as np
+
+from weldctl.config import load_cell
+from weldctl.paths import DEFAULT_CELL
+from weldctl.planning.plan import Planner
+from weldctl.runtime.lockstep import run_lockstep
+from weldctl.scenario import Scenario, load_scenario
+
+# The paper scenario's disturbances end at 26 s of the weld; after them only the calibration error (which turns
+# with the workpiece at ~0.03 Hz) and noise remain, so energy above OSC_BAND_HZ there is the loop's own ringing.
+OSC_BAND_HZ = 2.0
+OSC_LIMIT_N = 0.1
+
+
+@dataclass(frozen=True)
+class Point:
+    wrist_n_m: float
+    contact_n_m: float = 1e5
+    rot_nm_rad: float = 200.0
+    delay_cycles: int = 0
+    servo_hz: float = 100.0
+    noise_n: float | None = None
+
+    def label(self) -> str:
+        parts = [f"wrist {self.wrist_n_m:.0e}"]
+        if self.contact_n_m != 1e5:
+            parts.append(f"contact {self.contact_n_m:.0e}")
+        if self.rot_nm_rad != 200.0:
+            parts.append(f"rot {self.rot_nm_rad:g}")
+        if self.delay_cycles:
+            parts.append(f"delay +{self.delay_cycles}")
+        if self.servo_hz != 100.0:
+            parts.append(f"servo {self.servo_hz:g} Hz")
+        if self.noise_n is not None:
+            parts.append(f"noise {self.noise_n:g} N")
+        return ", ".join(parts)
+
+
+def default_grid() -> list[Point]:
+    grid = [Point(k) for k in (5e3, 1e4, 3e4, 1e5, 3e5, 1e6)]
+    grid += [Point(k, contact_n_m=c) for k in (1e5, 1e6) for c in (1e4, 1e7)]
+    grid += [Point(k, delay_cycles=3) for k in (1e4, 1e5, 1e6)]
+    grid += [Point(k, servo_hz=bw) for k in (1e5, 1e6) for bw in (30.0, 300.0)]
+    grid += [Point(1e5, noise_n=0.1), Point(1e6, noise_n=0.1)]
+    grid += [Point(1e5, rot_nm_rad=r) for r in (50.0, 5e3)]
+    return grid
+
+
+def overrides(point: Point, mode: str) -> dict:
+    """The cell overrides of one grid point (plant, drives, sensors) and the control mode."""
+    base = tomllib.loads(DEFAULT_CELL.read_text())
+    ov: dict = {
+        "control": {"mode": mode},
+        "plant": {"wrist_stiffness": [point.wrist_n_m] * 3 + [point.rot_nm_rad] * 3,
+                  "contact_normal_stiffness_n_m": point.contact_n_m,
+                  "contact_lateral_stiffness_n_m": point.contact_n_m,
+                  "force_delay_cycles": point.delay_cycles},
+    }
+    robots = base["robots"]
+    for r in robots:
+        r["drive"]["servo_bandwidth_hz"] = point.servo_hz
+    ov["robots"] = robots
+    if point.noise_n is not None:
+        sensors = base["sensors"]
+        for s in sensors:
+            s["noise_n"] = point.noise_n
+        ov["sensors"] = sensors
+    return ov
+
+
+def oscillation_n(records: list[dict], period_s: float) -> float:
+    """RMS (N) of the force-vector error above OSC_BAND_HZ over the weld after the disturbances (from 26 s on)."""
+    weld = [r for r in records if r["state"] == "welding"]
+    if len(weld) < 10:
+        return float("nan")
+    t0 = weld[0]["t"]
+    tail = [r for r in weld if r["t"] - t0 >= 26.0] or weld[-max(10, len(weld) // 8):]
+    e = np.array([r["h_int_true"][:3] for r in tail]) - np.array([r["h_int_des"][:3] for r in tail])
+    spec = np.fft.rfft(e - e.mean(axis=0), axis=0)
+    f = np.fft.rfftfreq(len(e), period_s)
+    hi = f >= OSC_BAND_HZ
+    power = np.sum(np.abs(spec[hi]) ** 2) * 2.0 / len(e) ** 2
+    return float(np.sqrt(power))
+
+
+def run_point(point: Point, plan, base: Scenario) -> dict:
+    row: dict = {"point": point.label(), **point.__dict__}
+    for mode in ("adaptive", "constant"):
+        cell = load_cell(None, overrides=overrides(point, mode))
+        sc = Scenario(base.spec, cell, base.path)
+        r = run_lockstep(sc, plan=plan, planner=Planner(cell))
+        s = r.summary
+        ident = s.get("identification", {})
+        row[mode] = {
+            "rms_force_vector_n": s.get("rms_internal_force_error_n"),
+            "max_force_vector_n": s.get("max_internal_force_error_n"),
+            "rms_press_n": s.get("rms_internal_force_error_z_n"),
+            "oscillation_n": oscillation_n(r.records, cell.scheduler.period_s),
+            "max_torch_error_mm": 1e3 * s.get("max_torch_error_m", float("nan")),
+            "max_outer_correction_mm": 1e3 * s.get("max_outer_correction_m", float("nan")),
+            "identified_n_m": ident.get("press_stiffness_n_m"),
+            "id_status": ident.get("status"),
+            "lag_cycles": ident.get("lag_cycles"),
+            "crossover_hz": ident.get("crossover_hz"),
+            "B_press": ident.get("inner_B", [0, 0, 0])[2],
+            "stopped_by": (s.get("stopped_by") or {}).get("message"),
+        }
+    a, c = row["adaptive"], row["constant"]
+    row["adaptive_over_constant"] = (a["rms_force_vector_n"] / c["rms_force_vector_n"]
+                                     if a["rms_force_vector_n"] and c["rms_force_vector_n"] else float("nan"))
+    row["sustained_oscillation"] = bool(a["oscillation_n"] > OSC_LIMIT_N or c["oscillation_n"] > OSC_LIMIT_N)
+    return row
+
+
+def run(args) -> int:
+    base = load_scenario("paper")
+    planner = Planner(base.cell)
+    plan = planner.plan(optimise=False) if args.no_optimise else planner.plan()
+    grid = default_grid()
+    if args.quick:
+        grid = [Point(5e3), Point(1e5), Point(3e5)]
+    rows = []
+    if not args.json:
+        print(f"{'grid point':34} {'adaptive rms/max N':>19} {'constant rms/max N':>19} {'a/c':>5} {'osc N':>6} "
+              f"{'torch mm':>8} {'k_id N/m':>9} {'lag':>3} {'fc Hz':>5} {'B N s/m':>8}  stop")
+    for p in grid:
+        row = run_point(p, plan, base)
+        rows.append(row)
+        if not args.json:
+            a, c = row["adaptive"], row["constant"]
+            osc = max(a["oscillation_n"], c["oscillation_n"])
+            print(f"{row['point']:34} {a['rms_force_vector_n']:8.4f} / {a['max_force_vector_n']:7.3f}  "
+                  f"{c['rms_force_vector_n']:8.4f} / {c['max_force_vector_n']:7.3f}  "
+                  f"{row['adaptive_over_constant']:5.2f} "
+                  f"{osc:6.3f} {a['max_torch_error_mm']:8.3f} {a['identified_n_m']:9.3g} {a['lag_cycles']:3d} "
+                  f"{a['crossover_hz']:5.2f} {a['B_press']:8.3g}  {a['stopped_by'] or ''}", flush=True)
+    if args.json:
+        json.dump(rows, sys.stdout, default=float)
+        print()
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("sweep", help="force loops in lockstep over stiffness, delay, servo and noise")
+    parser.add_argument("--quick", action="store_true", help="three grid points (5e3, 1e5, 3e5 N/m)")
+    parser.add_argument("--no-optimise", action="store_true", help="keep the nominal initial weld position")
+    parser.add_argument("--json", action="store_true", help="print one JSON list")
+    parser.set_defaults(func=run)

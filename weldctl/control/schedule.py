@@ -1,0 +1,145 @@
+"""The inner loop's gain schedule: engage gains safe over the configured stiffness range, crossover per delay.
+
+The loop model (weldctl/control/loop_model.py) shows that with B = k_e / w_c the margins depend only on the
+crossover w_c and the loop's timing, so one search per configuration gives the largest crossover with the
+required margins for each extra delay, and the stiffness identified at engage (weldctl/control/kernels.py,
+identify_kernel) sets B. The engage itself runs with the gains of the stiffest chain in range (slow on a soft
+one, never unstable), lowered towards the estimate as it firms up with a safety factor, and fixed at the
+estimate when the ramp ends. docs/THEORY.md (loop model and gain schedule) has the argument and its limits.
+
+Not real-time safe: it runs when a Controller is built (cached per timing).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from weldctl.config import Cell
+from weldctl.control import kernels as K
+from weldctl.control.loop_model import AxisGains, LoopTiming, Margins, ScheduleShape, best_crossover, margins
+
+# OptoForce filter codes (docs/PROTOCOLS.md, RDT): the sensor's own low-pass corner per code.
+SENSOR_FILTER_HZ = {0: 0.0, 1: 500.0, 2: 150.0, 3: 50.0, 4: 15.0, 5: 5.0, 6: 1.5}
+
+
+def loop_timing(cell: Cell, period_s: float | None = None, extra_delay_cycles: int | None = None,
+                servo_bandwidth_hz: float | None = None) -> LoopTiming:
+    """The force loop's timing from the cell: period, the configured extra delay, the slowest transfer robot's
+    servo, the wrench filter and the slower sensor's own filter."""
+    c = cell.control
+    drives = [r.drive for r in cell.transfer]
+    slow = min(drives, key=lambda d: d.servo_bandwidth_hz)
+    sensor_hz = [SENSOR_FILTER_HZ.get(s.filter_code, 0.0) for s in cell.sensors]
+    sensor_hz = [h for h in sensor_hz if h > 0.0]
+    return LoopTiming(
+        period_s=cell.scheduler.period_s if period_s is None else period_s,
+        extra_delay_cycles=c.schedule.extra_delay_cycles if extra_delay_cycles is None else extra_delay_cycles,
+        servo_bandwidth_hz=slow.servo_bandwidth_hz if servo_bandwidth_hz is None else servo_bandwidth_hz,
+        servo_damping=slow.servo_damping,
+        wrench_filter_hz=c.wrench_filter_hz,
+        sensor_filter_hz=min(sensor_hz) if sensor_hz else 0.0,
+    )
+
+
+@lru_cache(maxsize=256)
+def crossover_table(timing: LoopTiming, shape: ScheduleShape, pm_deg: float, gm_db: float, fc_max_hz: float,
+                    fc_min_hz: float) -> tuple[tuple[float, Margins | None], ...]:
+    """Per extra delay 0..ID_LAGS-1: the scheduled crossover (Hz, 0 where none is safe) and its margins."""
+    out = []
+    for n in range(K.ID_LAGS):
+        t = LoopTiming(timing.period_s, n, timing.servo_bandwidth_hz, timing.servo_damping,
+                       timing.wrench_filter_hz, timing.sensor_filter_hz)
+        best = best_crossover(t, shape, pm_deg, gm_db, fc_max_hz, fc_min_hz)
+        out.append((0.0, None) if best is None else best)
+    return tuple(out)
+
+
+def intrinsic_lag_cycles(timing: LoopTiming) -> float:
+    """The lag (cycles) of squeeze -> force with no extra delay, as the identification's lag search sees it:
+    the latch, the drive's ramp, the servo and the filters (low-frequency group delay of the model)."""
+    from weldctl.control.loop_model import _freq, _lowpass_bilinear, plant_tf
+
+    t0 = LoopTiming(timing.period_s, 0, timing.servo_bandwidth_hz, timing.servo_damping, timing.wrench_filter_hz,
+                    timing.sensor_filter_hz)
+    npl, dpl = plant_tf(1.0, t0)
+    nf, df = _lowpass_bilinear(timing.wrench_filter_hz, timing.period_s)
+    num, den = np.convolve(npl, nf), np.convolve(dpl, df)
+    w = np.array([0.01, 0.02]) * 2.0 * math.pi * timing.period_s
+    ph = np.unwrap(np.angle(_freq(num, den, w)))
+    return float(-(ph[1] - ph[0]) / (w[1] - w[0]))
+
+
+@dataclass(frozen=True)
+class InnerSchedule:
+    """What the Controller packs: the engage gains (per axis M, B, sigma of the inner loop), C_ID and C_ID_WC."""
+
+    timing: LoopTiming
+    shape: ScheduleShape
+    table: tuple[tuple[float, Margins | None], ...]
+    crossover_hz: float            # at the configured extra delay (0: no safe gains)
+    margins: Margins | None
+    lag_base_cycles: float
+    engage_M: np.ndarray
+    engage_B: np.ndarray
+    engage_sigma: np.ndarray
+    c_id: np.ndarray
+    c_id_wc: np.ndarray
+
+    def report(self) -> dict:
+        """Plain values for status, telemetry headers and `--json`."""
+        return {
+            "period_s": self.timing.period_s, "extra_delay_cycles": self.timing.extra_delay_cycles,
+            "servo_bandwidth_hz": self.timing.servo_bandwidth_hz, "crossover_hz": self.crossover_hz,
+            "margins": None if self.margins is None else self.margins.as_dict(),
+            "crossover_hz_per_extra_delay": [fc for fc, _ in self.table],
+            "lag_base_cycles": self.lag_base_cycles,
+        }
+
+
+def inner_schedule(cell: Cell, period_s: float | None = None) -> InnerSchedule:
+    """The schedule for the cell's configuration (ConfigError-free: check-config refuses what cannot work)."""
+    sc = cell.control.schedule
+    timing = loop_timing(cell, period_s=period_s)
+    shape = ScheduleShape(sc.mass_ratio, sc.integral_ratio)
+    table = crossover_table(timing, shape, sc.phase_margin_min_deg, sc.gain_margin_min_db, sc.crossover_max_hz,
+                            sc.crossover_min_hz)
+    fc, m = table[timing.extra_delay_cycles]
+    inner = cell.control.inner
+    lam = timing.period_s
+    M = np.array(inner.M, dtype=float)
+    B = np.array(inner.B, dtype=float)
+    sigma = np.full(6, float(inner.sigma))
+    if fc > 0.0:
+        g = shape.gains(sc.stiffness_max_n_m, fc, lam)
+        for a in range(3):
+            if inner.B[a] == 0.0 and inner.M[a] == 0.0:
+                continue  # a rigid axis stays rigid
+            k = sc.stiffness_max_n_m * (1.0 if a == 2 else sc.lateral_ratio)
+            ga = shape.gains(k, fc, lam)
+            M[a], B[a], sigma[a] = ga.M, ga.B, g.sigma
+    c_id = np.zeros(K.CID_SIZE)
+    c_id[K.CID_ON] = 1.0 if (sc.enabled and fc > 0.0) else 0.0
+    c_id[K.CID_K_MIN] = sc.stiffness_min_n_m
+    c_id[K.CID_K_MAX] = sc.stiffness_max_n_m
+    c_id[K.CID_SAFETY] = sc.engage_safety
+    c_id[K.CID_DH_MIN] = sc.identify_min_rise_n
+    c_id[K.CID_LAT_RATIO] = sc.lateral_ratio
+    lag_base = intrinsic_lag_cycles(timing)
+    c_id[K.CID_LAG_BASE] = lag_base
+    c_id[K.CID_EXTRA_CFG] = timing.extra_delay_cycles
+    c_id[K.CID_MASS_RATIO] = sc.mass_ratio
+    c_id[K.CID_INT_RATIO] = sc.integral_ratio
+    # at least 0.1 s of samples before a provisional estimate is trusted
+    c_id[K.CID_N_MIN] = max(10.0, 0.1 / lam)
+    c_id[K.CID_SHARE] = sc.grasp_compliance_share
+    c_id_wc = np.array([2.0 * math.pi * f for f, _ in table])
+    return InnerSchedule(timing, shape, table, fc, m, lag_base, M, B, sigma, c_id, c_id_wc)
+
+
+def axis_margins(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming) -> Margins:
+    """Margins of one axis with the given gains (fixed or scheduled) against a stiffness."""
+    return margins(stiffness_n_m, gains, timing)
