@@ -5,7 +5,7 @@ configuration. The cycle (`read`, `write`, `sync`, `quick_stop`) is real-time sa
 during the cycle no canopen Notifier thread runs (it is stopped at the end of `open`), frames are read
 non-blockingly in `read()` (over socketcand by one compiled recv + parse, else `bus.recv(timeout=0)`), and
 RPDOs then one SYNC go out in `sync()` from weldctl's own timed loop. canopen's `sync.start()` /
-`rpdo.start()` periodic tasks are never used: they are unsynchronised threads (PROTOCOLS.md section 2).
+`rpdo.start()` periodic tasks are never used: they are unsynchronised threads (docs/PROTOCOLS.md section 2.5).
 
 Over socketcand the group builds a `SocketcandBatchBus` (python-can's client plus a batched send and a
 bulk, select-free receive), so one cycle costs one `sendall` and, per read, one or two `recv` calls
@@ -33,7 +33,7 @@ from weldctl.drivers.cia402_group import Cia402Group
 from weldctl.errors import ConfigError, DriverError
 
 SYNC_ID = 0x080
-FRAME_BITS_OVERHEAD = 55  # worst-case bit-stuffed standard frame: 55 + 10 n bits (PROTOCOLS.md)
+FRAME_BITS_OVERHEAD = 55  # worst-case bit-stuffed standard frame: 55 + 10 n bits (docs/PROTOCOLS.md section 2.4)
 FRAME_BITS_PER_BYTE = 10
 DEFAULT_LOAD_LIMIT = 0.6
 

@@ -7,7 +7,7 @@ from enum import IntEnum
 
 import numpy as np
 
-# Controlword commands (CiA 402, PROTOCOLS.md section 2); bit 7 is fault reset (rising edge), bit 8 halt.
+# Controlword commands (CiA 402, docs/PROTOCOLS.md section 2.1); bit 7 is fault reset (rising edge), bit 8 halt.
 CW_DISABLE_VOLTAGE = 0x00
 CW_QUICK_STOP = 0x02
 CW_SHUTDOWN = 0x06
@@ -49,7 +49,7 @@ class DriveState(IntEnum):
     FAULT = 7
 
 
-# (state, mask, value): the decode table of PROTOCOLS.md section 2; the patterns are mutually exclusive.
+# (state, mask, value): the decode table of docs/PROTOCOLS.md section 2.1; the patterns are mutually exclusive.
 STATE_DECODE_TABLE: tuple[tuple[DriveState, int, int], ...] = (
     (DriveState.NOT_READY_TO_SWITCH_ON, 0x4F, 0x00),
     (DriveState.SWITCH_ON_DISABLED, 0x4F, 0x40),

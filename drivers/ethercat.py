@@ -68,7 +68,7 @@ AL_STATUS_TEXT = {0x0000: "No error", 0x0001: "Unspecified error", 0x0011: "Inva
 _NMT_OF_AL = {OP_STATE: 0x05, SAFEOP_STATE: 0x7F, PREOP_STATE: 0x7F}
 _NMT_STOPPED = 0x04
 
-# Lean CSP process image per slave, the same objects as the CAN RPDO1/TPDO1 (PROTOCOLS.md section 2);
+# Lean CSP process image per slave, the same objects as the CAN RPDO1/TPDO1 (docs/PROTOCOLS.md section 2.3);
 # CoE process data are little-endian.
 RXPDO_INDEX = 0x1600
 TXPDO_INDEX = 0x1A00

@@ -1,6 +1,6 @@
 """OptoForce / OnRobot HEX force/torque sensor over UDP (ATI Net F/T "RDT" protocol): codec and driver.
 
-Protocol facts are in /work/shared/PROTOCOLS.md section 1: 8-byte big-endian requests `>HHI` with
+Protocol facts are in docs/PROTOCOLS.md section 1: 8-byte big-endian requests `>HHI` with
 header 0x1234 and 36-byte big-endian records `>III6i`. The pure codec functions at the top are shared
 by the driver below, the loopback emulator (weldctl.sim.ft_sensor) and the tests.
 """

@@ -2,7 +2,7 @@
 
 The sequence rule, the counters and the status latch live here once; `OptoForceSensor` (drivers/optoforce.py) keeps
 its state in two preallocated arrays laid out below and calls `drain_socket` once per read() and `ingest_datagram`
-for a datagram handed in from Python. Records are `>III6i` (PROTOCOLS.md section 1), decoded byte by byte here so the
+for a datagram handed in from Python. Records are `>III6i` (docs/PROTOCOLS.md §1.3), decoded byte by byte here so the
 result does not depend on the host's byte order.
 """
 

@@ -21,7 +21,7 @@ def calibration_orientations(n: int, seed: int) -> np.ndarray:
 
 
 def simulate_calibration(cell: Cell, i: int, seed: int, n_poses: int = 10, noise: bool = True) -> GravityModel:
-    """Identify sensor i's bias and gripper load from n_poses simulated readings at rest (SPEC section 7)."""
+    """Identify sensor i's bias and gripper load from n_poses simulated readings at rest (docs/THEORY.md eq. 28)."""
     p = cell.plant
     sensor = FtSensorModel(cell.sensor_for(cell.robots[i].name), np.random.default_rng(seed + 1000 * i),
                            noise=noise)

@@ -4,7 +4,7 @@ One `CiA402Drive` per node, driven by a host loop without threads: `on_frame(id,
 frame seen on the bus and `step(now_s)` for the frames the drive sends. `DriveBus` holds the drives of
 one bus and can also pump a python-can `Bus` directly (e.g. `virtual`) for in-process tests.
 
-Objects, frames and the state machine follow /work/shared/PROTOCOLS.md section 2 (CiA 301 / CiA 402).
+Objects, frames and the state machine follow docs/PROTOCOLS.md section 2 (CiA 301 / CiA 402).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ from weldctl.drivers.cia402 import (
     rad_to_counts,
 )
 
-# (state, mask, value) straight from PROTOCOLS.md section 2.
+# (state, mask, value) straight from docs/PROTOCOLS.md section 2.1.
 TABLE = [
     (DriveState.NOT_READY_TO_SWITCH_ON, 0x4F, 0x00),
     (DriveState.SWITCH_ON_DISABLED, 0x4F, 0x40),

@@ -1,4 +1,4 @@
-"""Wrist F/T gravity compensation (SPEC 7): identification on synthetic data, compensation, refusal."""
+"""Wrist F/T gravity compensation (docs/THEORY.md section 6): identification on synthetic data, compensation, refusal."""
 
 import numpy as np
 import pytest

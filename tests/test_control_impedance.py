@@ -1,4 +1,4 @@
-"""Adaptive variable impedance (SPEC 6): closed forms, modes, clamps, signs, stability, coordination."""
+"""Adaptive variable impedance (docs/THEORY.md section 7.2): closed forms, modes, clamps, signs, stability, coordination."""
 
 import numpy as np
 import pytest
@@ -275,7 +275,7 @@ def test_sigma_just_below_bound_stays_bounded_in_stiff_environment():
 
 def test_bound_is_real_above_exact_zoh_limit_it_diverges():
     # For this recursion the loop's exact limit is sigma < 1 - a = 1 - exp(-lambda B/M) = 0.2775, for any
-    # k_e (root locus of (z-1)^2 (z-a) + K z (z-1+sigma)); SPEC's lambda B/(M + lambda B) = 0.245 is its
+    # k_e (root locus of (z-1)^2 (z-a) + K z (z-1+sigma)); docs/THEORY.md eq. 52, lambda B/(M + lambda B) = 0.245, is its
     # first-order expansion and so a little conservative (exp(-x) <= 1/(1+x)). Validation refuses both
     # values, so the internal coefficient is set directly to show what the bound protects against.
     g = make_gains(sigma=0.2)
@@ -303,7 +303,7 @@ def test_adaptive_beats_constant_on_sinusoidal_environment():
     # Low-frequency analysis: constant ~ B w A / sqrt 2 = 0.144 N; adaptive ~ that times w lambda / sigma.
     assert rms_const == pytest.approx(65 * np.pi * 1e-3 / np.sqrt(2), rel=0.02)
     assert ratio > 5.0
-    # The paper's sigma = 0.01 helps only ~15 % (SPEC 6).
+    # The paper's sigma = 0.01 helps only ~15 % (docs/THEORY.md section 9, C12).
     assert 1.05 < rms_const / rms_force_error("adaptive", 0.01, k_e) < 1.3
 
 
@@ -312,7 +312,7 @@ def test_adaptive_beats_constant_on_sinusoidal_environment():
 
 R1 = np.array([0.0, 0.0, -0.06])  # grasp of robot 1 (lower pipe) from the centre of mass, frame m
 R2 = np.array([0.0, 0.0, 0.04])
-H_I_D = np.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0])  # presses the pipes together (SPEC 5)
+H_I_D = np.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0])  # presses the pipes together (docs/THEORY.md section 5)
 
 
 def coord_gains(sigma=0.1):
@@ -509,10 +509,10 @@ K_CELL = 1.0 / (1e-4 + 1e-4 + 1e-5)  # the paper cell's two wrists (1e4 N/m) and
 
 @pytest.mark.parametrize("B,sigma_paper", [(65.0, 0.01), (90.0, 0.1)])  # outer, inner (scenario "paper")
 def test_the_wrench_filter_keeps_the_loops_stable_well_inside_the_bound(B, sigma_paper):
-    """The SPEC bound belongs to the unfiltered law. With the 40 Hz filter (5x the cell's loop crossover,
+    """The bound of docs/THEORY.md eq. 52 belongs to the unfiltered law. With the 40 Hz filter (5x the cell's loop crossover,
     ~8 Hz) the stable range at the cell's stiffness shrinks, but by under a quarter: the bound stays the
     relevant one there, and the configured sigmas (0.01 outer, 0.1 inner) keep a margin of 2x or more. In
-    stiff environments it is not: the filter's lag cuts the loop's stiffness limit from 1.6e5 N/m (SPEC 6)
+    stiff environments it is not: the filter's lag cuts the loop's stiffness limit from 1.6e5 N/m (docs/THEORY.md eq. 53)
     to ~2e4 N/m, as an 8 ms servo lag does, still 4x the cell's grasp stiffness."""
     bound = LAMBDA_S * B / (1.0 + LAMBDA_S * B)
     exact = 1.0 - np.exp(-LAMBDA_S * B)  # the unfiltered loop's exact limit (any k_e)

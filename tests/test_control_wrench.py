@@ -1,4 +1,4 @@
-"""Grasp algebra of SPEC 5: identities on seeded random grasps, Newton-Euler analytic cases, sensor flip."""
+"""Grasp algebra of docs/THEORY.md section 5: identities on seeded random grasps, Newton-Euler analytic cases, sensor flip."""
 
 import numpy as np
 import pytest
@@ -69,7 +69,7 @@ def test_identities_on_random_grasps(grasps):
 
 
 def test_paper_eq18_sign_is_wrong():
-    # The printed Eq. 18 uses +S(r_i); with it W W_dagger != I (SPEC 5), so the correction matters.
+    # The printed Eq. 18 uses +S(r_i); with it W W_dagger != I (docs/THEORY.md section 9, C4), so the correction matters.
     r1, r2 = np.array([0.1, 0.0, -0.05]), np.array([-0.1, 0.02, 0.05])
     Wd_paper = w_dagger(-r1, -r2)
     assert np.max(np.abs(grasp_matrix(r1, r2) @ Wd_paper - np.eye(6))) > 1e-2
@@ -89,7 +89,7 @@ def test_split_and_distribute_round_trip(grasps):
 
 
 def test_internal_wrench_is_half_difference():
-    # SPEC 5: h_i = 1/2 (W1 h1 - W2 h2); two robots squeezing along z with no moment arms.
+    # docs/THEORY.md eq. 26: h_i = 1/2 (W1 h1 - W2 h2); two robots squeezing along z with no moment arms.
     r1, r2 = np.array([0.0, 0.0, -0.06]), np.array([0.0, 0.0, 0.04])
     h = np.array([0, 0, 15.0, 0, 0, 0, 0, 0, -15.0, 0, 0, 0])
     h_ext, h_E, h_I, h_int = split_wrench(h, r1, r2)

@@ -64,7 +64,7 @@ _master_ids = st.one_of(
 
 
 def _master_oracle(frames):
-    """Expected counters and final feedback, from CiA 301 / PROTOCOLS.md framing alone."""
+    """Expected counters and final feedback, from CiA 301 / docs/PROTOCOLS.md framing alone."""
     counters = {"rx_frames": 0, "rx_malformed": 0, "rx_ignored": 0}
     pos = {}
     emcy = {}

@@ -33,7 +33,7 @@ def models(cell):
 
 @pytest.fixture(scope="module")
 def T_obj(cell):
-    """The workpiece in the flat welding position at theta = 0 (SPEC 2), at the layout's nominal point."""
+    """The workpiece in the flat welding position at theta = 0 (docs/THEORY.md eq. 7), at the layout's nominal point."""
     seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
     T = np.eye(4)
     T[:3, :3] = rpy_matrix((0.0, 0.0, cell.seam.weld_yaw_rad)) @ seam.frame(0.0).T

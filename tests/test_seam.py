@@ -1,4 +1,4 @@
-"""Seam geometry against the facts of SPEC.md section 1."""
+"""Seam geometry against the facts of docs/THEORY.md section 1."""
 
 import numpy as np
 import pytest

@@ -14,7 +14,7 @@ from weldctl.paths import DEFAULT_CELL
 from weldctl.schema import Context, choice, num, parse, sub, text, vec
 
 PI = math.pi
-# Worst-case bit-stuffed standard CAN frame with n data bytes: 55 + 10 n bits (PROTOCOLS.md section 2).
+# Worst-case bit-stuffed standard CAN frame with n data bytes: 55 + 10 n bits (docs/PROTOCOLS.md section 2.4).
 SYNC_BITS = 55
 
 
@@ -207,7 +207,7 @@ class Loop:
                 ctx.fail(f"{path}.B[{i}]", f"= 0 must be above 0 where M[{i}] = {m} > 0 (M > 0 with B = 0 is refused)")
 
     def sigma_bound(self, lambda_s: float) -> float:
-        """sigma < lambda B / (M + lambda B) on every compliant axis (SPEC section 6)."""
+        """sigma < lambda B / (M + lambda B) on every compliant axis (docs/THEORY.md eq. 52)."""
         bounds = [lambda_s * b / (m + lambda_s * b) for m, b in zip(self.M, self.B, strict=True) if b > 0]
         return min(bounds) if bounds else 1.0
 

@@ -1,4 +1,4 @@
-"""Saddle-seam geometry of two intersecting pipes (SPEC section 1), vectorised over the seam parameter theta."""
+"""Saddle-seam geometry of two intersecting pipes (docs/THEORY.md §1), vectorised over the seam parameter theta."""
 
 from __future__ import annotations
 

@@ -240,13 +240,13 @@ class Controller:
         #   near Nyquist (100 Hz). A first-order bilinear stage at wrench_filter_hz = 40 Hz (3x the loop pole,
         #   5x the crossover) cuts that jerk by ~3x (its zero sits at Nyquist) and costs ~8 deg of phase at the
         #   crossover, of a margin of ~40 deg left by the sample delay and the servo lag.
-        #   Stability: the bound sigma < lambda B / (M + lambda B) (SPEC 6) is the unfiltered law's (its exact
+        #   Stability: sigma < lambda B/(M + lambda B) (docs/THEORY.md eq. 52) is the unfiltered law's bound (its exact
         #   limit 1 - exp(-lambda B / M) holds for any stiffness). A unit-DC low-pass adds phase lag
         #   ~ f_crossover / f_corner at the crossover, so it stays harmless only while the corner is well above
         #   the crossover, i.e. in a soft environment. At the cell's grasp stiffness (wrists and contact in series,
         #   ~4.8e3 N/m) the closed discrete loop (one-sample delay) stays stable up to sigma = 0.19 (outer,
         #   B = 65) and 0.26 (inner, B = 90), 0.78..0.83 of the bound, twice the configured 0.01 / 0.1; its
-        #   stiffness limit falls from 1.6e5 N/m to ~2e4 N/m (as an 8 ms servo lag does, SPEC 6), still 4x the
+        #   stiffness limit falls from 1.6e5 to ~2e4 N/m (like an 8 ms servo lag, docs/THEORY.md eq. 53), still 4x the
         #   cell's. So the bound stays necessary but is no longer sufficient near it, nor for stiff grasps:
         #   test_control_impedance.py shows this by eigenvalues and in the time domain.
         # * the torch's grasp-deflection term (robot 1's force x compliance): outside the force loops (only the

@@ -1,4 +1,4 @@
-"""Wrist F/T gravity compensation (SPEC 7): least-squares bias/load identification, online correction."""
+"""Wrist F/T gravity compensation (docs/THEORY.md §6): least-squares bias/load identification, online correction."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def _skew_rows(f: np.ndarray) -> np.ndarray:
 
 
 def identify(R_list, F, T, g: float = G_MPS2, max_condition: float = MAX_CONDITION) -> GravityModel:
-    """Identify F0, G_w, com_s, T0 from K static poses by linear least squares, exactly as SPEC 7.
+    """Identify F0, G_w, com_s, T0 from K static poses by linear least squares, docs/THEORY.md eq. 28.
 
     R_list (K,3,3): sensor orientation in the world (R_s_w from forward kinematics); F, T (K,3): readings
     in s with no external load. Forces: [I3, R_k^T][F0; G_w] = F_k; torques: [-S(F_k - F0), I3][c; T0] = T_k.

@@ -1,4 +1,4 @@
-"""Division-free adaptive variable impedance (SPEC 6) per axis and the symmetric outer/inner coordination."""
+"""Division-free adaptive variable impedance per axis and the symmetric outer/inner coordination (docs/THEORY.md §7)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from weldctl.control.wrench import GraspWorkspace, split_into
 from weldctl.errors import ConfigError
 
-# Per axis, with force error eps = h_d - h in the robot-on-object convention (SPEC 6):
+# Per axis, with force error eps = h_d - h in the robot-on-object convention (docs/THEORY.md eqs. 31-36):
 #   Phi_k   = Phi_{k-1} + (sigma/B) eps_{k-1}      integral force term (Duan et al. 2018, with
 #                                                 Delta_B = B Phi / e_dot: no division by a velocity)
 #   u_k     = eps_k + B Phi_k
@@ -50,7 +50,7 @@ def soft_saturate(x, knee, end, inv_w, limit) -> np.ndarray:
 
 
 def sigma_bound(M, B, lambda_s: float) -> np.ndarray:
-    """Per-axis stability bound lambda*B/(M + lambda*B) on sigma (SPEC 6); inf on rigid axes (M = B = 0)."""
+    """Per-axis stability bound lambda*B/(M + lambda*B) on sigma (docs/THEORY.md eq. 52); inf if rigid (M = B = 0)."""
     M = np.asarray(M, dtype=float)
     B = np.asarray(B, dtype=float)
     den = M + lambda_s * B
@@ -184,7 +184,7 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
     """Advance one cycle on force error eps = h_d - h (6,), robot-on-object; return state.e (the correction).
 
     The returned array is state.e itself (e_{k+1}, m or rad), valid until the next step. mode "adaptive"
-    runs SPEC 6; "constant" is the same law with sigma = 0 and no integral term (Phi held at 0); "none" is
+    runs docs/THEORY.md §7.2; "constant" is the same law with sigma = 0 and no integral term (Phi held at 0); "none" is
     pure position control (the whole state is zeroed, e = 0). While contact_ok is False, Phi is frozen and
     the stored error is dropped, so the lost-contact error never enters the integral. |B Phi| is clamped to
     max_integral; |v| to max_correction_speed; |e| is softly clamped to max_correction (soft_saturate of the
@@ -240,7 +240,7 @@ def impedance_step(gains: ImpedanceGains, state: ImpedanceState, eps, mode: str 
 
 
 # ---------------------------------------------------------------------------------------------------
-# Symmetric coordination (SPEC 6): one outer loop on the object, one relative inner loop on the pair.
+# Symmetric coordination (docs/THEORY.md eq. 38): one outer loop on the object, one relative inner loop on the pair.
 
 
 @dataclass(frozen=True, eq=False)

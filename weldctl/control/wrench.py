@@ -1,10 +1,10 @@
-"""Two-robot grasp algebra (SPEC 5): grasp matrix, load distribution, wrench split, Newton-Euler."""
+"""Two-robot grasp algebra (docs/THEORY.md section 5): grasp matrix, load distribution, wrench split, Newton-Euler."""
 
 from __future__ import annotations
 
 import numpy as np
 
-# Convention (SPEC 5): a 12-vector h = [f1; n1; f2; n2] is the wrench applied BY robot i ON the object
+# Convention (docs/THEORY.md section 5): a 12-vector h = [f1; n1; f2; n2] is the wrench applied BY robot i ON the object
 # at its grasp point p_i, with r_i = p_i - p_c (centre of mass to grasp), everything in one frame
 # (preferably the object mass frame m). Moments are about the grasp point (h) or the centre of
 # mass (object wrenches h_m, h_i). A wrist F/T sensor measures the opposite sign; see sensor_to_object.
@@ -47,7 +47,7 @@ def skew(v) -> np.ndarray:
 
 
 def grasp_matrix(r1, r2, out: np.ndarray | None = None) -> np.ndarray:
-    """Grasp matrix W = [W1 W2] (6x12), W_i = [[I, 0], [S(r_i), I]], so h_m = W h (SPEC 5, Eq. 15).
+    """Grasp matrix W = [W1 W2] (6x12), W_i = [[I, 0], [S(r_i), I]], so h_m = W h (docs/THEORY.md eq. 21).
 
     Real-time safe when `out` (6x12) is given.
     """
@@ -60,9 +60,10 @@ def grasp_matrix(r1, r2, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def w_dagger(r1, r2, out: np.ndarray | None = None) -> np.ndarray:
-    """Corrected Eq. 18 (SPEC 5): W_dagger = 1/2 [[I,0],[-S(r1),I],[I,0],[-S(r2),I]] (12x6), W W_dagger = I.
+    """Eq. 18 corrected (docs/THEORY.md eq. 22): W_dagger = 1/2 [[I,0],[-S(r1),I],[I,0],[-S(r2),I]] (12x6).
 
-    A generalised (not Moore-Penrose) inverse: each robot carries half of h_m. Real-time safe with `out`.
+    W W_dagger = I. A generalised (not Moore-Penrose) inverse: each robot carries half of h_m.
+    Real-time safe with `out`.
     """
     Wd = np.empty((12, 6)) if out is None else out
     Wd.fill(0.0)
@@ -138,7 +139,7 @@ def split_into(ws: GraspWorkspace, h_r: np.ndarray, h_ext_obj: np.ndarray, h_E: 
 
 
 def split_wrench(h_r, r1, r2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Split robot-on-object wrenches h_r (12,) into external and internal parts (SPEC 5, Eq. 22 corrected).
+    """Split robot-on-object wrenches h_r (12,) into external and internal parts (docs/THEORY.md eq. 26).
 
     Returns (h_ext_obj = W h_r (6,) resultant at the centre of mass, h_E = W_dagger W h_r (12,),
     h_I = (I - W_dagger W) h_r (12,), h_int_obj = V# h_r (6,)); h_I = V h_int_obj and h_r = h_E + h_I.
@@ -167,7 +168,7 @@ def distribute(h_m, h_i, r1, r2) -> np.ndarray:
 
 
 def newton_euler(mass_kg: float, I_body, R_m_w, c_ddot, omega, omega_dot, g=GRAVITY_W_MPS2) -> np.ndarray:
-    """Eq. 13 (SPEC 5): the wrench h_m = [f; n] the robots must apply on the object at its centre of mass.
+    """Eq. 13 (docs/THEORY.md eq. 20): the wrench h_m = [f; n] the robots must apply on the object at its mass centre.
 
     f = M (c_ddot - g); n = I_w w_dot + w x I_w w with I_w = R I_body R^T. All vectors in the frame of
     R_m_w (the world, for R_m_w the object's orientation in the world); I_body (kg m^2) in frame m.

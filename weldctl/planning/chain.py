@@ -1,4 +1,4 @@
-"""The closed kinematic chain (SPEC section 3): flange targets of all three robots and branch-stable path IK."""
+"""The closed kinematic chain (docs/THEORY.md §3): flange targets of all three robots and branch-stable path IK."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The optimal initial weld position (SPEC section 4): DATBDMM, FM and GJE indices and an evolutionary search."""
+"""The optimal initial weld position (docs/THEORY.md §4): DATBDMM, FM and GJE indices and an evolutionary search."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The object's and the torch's trajectory in the flat welding position (SPEC section 2) and the seam time law."""
+"""The object's and the torch's trajectory in the flat welding position (docs/THEORY.md §2) and the seam time law."""
 
 from __future__ import annotations
 

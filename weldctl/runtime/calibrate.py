@@ -1,4 +1,4 @@
-"""Wrist F/T calibration (SPEC 7): choose well-spread wrist orientations, run them in the cycle, fit the models.
+"""Wrist F/T calibration (docs/THEORY.md §6): choose well-spread wrist poses, run them in the cycle, fit the models.
 
 Three parts, split by where they may run:
 - `wrist_poses` (offline, in the CLI): for each transfer robot, candidate orientations that move only the three
