@@ -7,6 +7,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from weldctl.drivers.cia402 import CW_ENABLE_OPERATION
+
 # ---------------------------------------------------------------------------
 # Force/torque sensors
 # ---------------------------------------------------------------------------
@@ -126,8 +128,8 @@ class AxisCommand:
     controlword: np.ndarray  # (n,) uint16
 
     @classmethod
-    def zeros(cls, n: int, controlword: int = 0x0F) -> AxisCommand:
-        """Allocate a command for n axes: targets 0 rad, every controlword `controlword` (0x0F enable)."""
+    def zeros(cls, n: int, controlword: int = CW_ENABLE_OPERATION) -> AxisCommand:
+        """Allocate a command for n axes: targets 0 rad, every controlword `controlword` (default: enable)."""
         return cls(pos_cmd_rad=np.zeros(n, dtype=np.float64),
                    controlword=np.full(n, controlword, dtype=np.uint16))
 

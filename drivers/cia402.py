@@ -16,6 +16,8 @@ CW_DISABLE_OPERATION = 0x07
 CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80
 CW_HALT = 0x100
+# The bits of a controlword that select the state-machine command (0-3; 7 and 8 are handled apart).
+CW_COMMAND_MASK = 0x0F
 
 # Statusword bits.
 SW_READY_TO_SWITCH_ON = 1 << 0
@@ -104,16 +106,16 @@ def controlword_command(controlword: int) -> int | None:
     Returns one of CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION.
     Pure, RT-safe.
     """
-    cw = controlword & 0x0F
+    cw = controlword & CW_COMMAND_MASK
     if cw & 0x02 == 0:  # 0xxx xx0x: disable voltage wins over everything else
         return CW_DISABLE_VOLTAGE
     if cw & 0x06 == 0x02:  # 0xxx x01x
         return CW_QUICK_STOP
     if cw & 0x07 == 0x06:  # 0xxx x110
         return CW_SHUTDOWN
-    if cw == 0x07:
+    if cw == CW_SWITCH_ON:
         return CW_SWITCH_ON
-    if cw == 0x0F:
+    if cw == CW_ENABLE_OPERATION:
         return CW_ENABLE_OPERATION
     return None
 

@@ -52,6 +52,7 @@ SAFEOP_STATE = 0x04
 OP_STATE = 0x08
 STATE_ACK = 0x10
 STATE_ERROR = 0x10
+AL_STATE_MASK = 0x0F  # the application-layer state in a slave's state byte; STATE_ERROR sits above it
 EC_NOFRAME = -1
 
 _STATE_NAMES = {NONE_STATE: "NONE", INIT_STATE: "INIT", PREOP_STATE: "PREOP", BOOT_STATE: "BOOT",
@@ -82,7 +83,7 @@ _AGE_MAX = np.iinfo(np.uint32).max
 
 def describe_al_state(state: int) -> str:
     """'SAFEOP', 'SAFEOP+ERROR', ... for a state byte as pysoem reports it. Pure."""
-    name = _STATE_NAMES.get(state & 0x0F, f"0x{state & 0x0F:02X}")
+    name = _STATE_NAMES.get(state & AL_STATE_MASK, f"0x{state & AL_STATE_MASK:02X}")
     return name + ("+ERROR" if state & STATE_ERROR else "")
 
 
@@ -341,7 +342,7 @@ class EthercatServoGroup(Cia402Group):
             st = int(s.state)
             self.al_state[i] = st
             self.al_status[i] = int(getattr(s, "al_status", 0))
-            self.fb.nmt_state[i] = _NMT_OF_AL.get(st & 0x0F, _NMT_STOPPED)
+            self.fb.nmt_state[i] = _NMT_OF_AL.get(st & AL_STATE_MASK, _NMT_STOPPED)
 
     def _release_master(self) -> None:
         if self._nic_open and self._own_master:

@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 
 # The AL state values and SOEM's "no frame" code, as the driver knows them from pysoem.
 from weldctl.drivers.ethercat import (
+    AL_STATE_MASK,
     EC_NOFRAME,
     INIT_STATE,
     NONE_STATE,
@@ -185,7 +186,7 @@ class FakeSlave:
         """Refresh `state` from the slave; returns the state found (without the error bit)."""
         self._master._check_open()
         self._refresh()
-        return self._ec_state & 0x0F
+        return self._ec_state & AL_STATE_MASK
 
     def reconfig(self, timeout: int = 500) -> int:
         """Re-run the slave's configuration (config_func / setup_func) and bring it to SAFEOP."""
@@ -320,7 +321,7 @@ class FakeSlave:
         self._ec_state = self._al | (STATE_ERROR if self._al_error else 0)
 
     def _request(self, value: int) -> None:
-        target = value & 0x0F
+        target = value & AL_STATE_MASK
         if value & STATE_ACK:
             self._al_error, self._al_status = False, AL_NO_ERROR
         elif self._al_error:
@@ -565,7 +566,7 @@ class FakeMaster:
         self._check_open()
         for s in self.slaves or ():
             s._refresh()
-        lowest = min(((s._ec_state & 0x0F) for s in self.slaves or ()), default=NONE_STATE)
+        lowest = min(((s._ec_state & AL_STATE_MASK) for s in self.slaves or ()), default=NONE_STATE)
         self._state = lowest
         return lowest
 

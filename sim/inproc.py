@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from weldctl.drivers.base import AxisFeedback, WrenchSample
-from weldctl.drivers.cia402 import DriveState, apply_commanded_transition
+from weldctl.drivers.cia402 import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, DriveState, apply_commanded_transition
 from weldctl.errors import DriverError
 
 from .plant import CellPlant
@@ -90,7 +90,7 @@ class PlantServoGroup:
 
     def disable_step(self) -> None:
         self._enabled = False
-        self._apply([0x00] * 6)
+        self._apply([CW_DISABLE_VOLTAGE] * 6)
 
     def stuck_description(self) -> str:
         return ", ".join(f"axis {i + 1} in {st.name}" for i, st in enumerate(self.states)
@@ -114,7 +114,7 @@ class PlantServoGroup:
                 self.target_rad[i] = q[i]
 
     def quick_stop(self) -> None:
-        self._apply([0x02] * 6)
+        self._apply([CW_QUICK_STOP] * 6)
 
     def close(self) -> None:
         self._enabled = False

@@ -15,7 +15,3 @@ class DriverError(WeldctlError):
 
 class PlanningError(WeldctlError):
     """No feasible plan: unreachable pose, joint limit, branch switch or collision."""
-
-
-class SafetyTrip(WeldctlError):
-    """A safety monitor tripped; the message names source, value, limit and cycle."""

@@ -33,13 +33,6 @@ from weldctl.workpiece import workpiece_body
 # Phases of the cycle; the daemon's state machine maps its states onto these (the kernels use the same).
 HOLD, ENGAGING, WELDING, RELEASING, STOPPING, DONE = K.HOLD, K.ENGAGING, K.WELDING, K.RELEASING, K.STOPPING, K.DONE
 PHASE_NAMES = ("hold", "engaging", "welding", "releasing", "stopping", "done")
-# The contact counts as lost (the adaptive integral freezes) when the pipes press with less than this
-# fraction of a desired compression above CONTACT_MIN_N.
-CONTACT_FRACTION = K.CONTACT_FRACTION
-CONTACT_MIN_N = K.CONTACT_MIN_N
-# Differential IK about the plan: at most this many quasi-Newton steps, converged below this (m and rad).
-IK_ITERATIONS = K.IK_ITERATIONS
-IK_TOLERANCE = K.IK_TOLERANCE
 
 
 def loop_gains(cell: Cell) -> CoordinationGains:
@@ -492,10 +485,6 @@ class Controller:
         s.phase = STOPPING
         self._plan_at(s, s.k_frac)
 
-    def stop_distance_samples(self, s: CycleState) -> float:
-        """Plan samples the stop travels from where it began: v0 T / (2 dt)."""
-        return s.stop_v0 * s.stop_T_s / self.period_s / 2.0
-
     def _advance_stop(self, s: CycleState) -> None:
         """Path velocity v0 (1 - 3u^2 + 2u^3), u = t/T: acceleration zero at both ends, jerk bounded
         (6 v0 / T^2 at most): a jerk-limited S-curve in closed form. Distance v0 T / 2."""
@@ -522,8 +511,3 @@ class Controller:
         which only a seam sensor would. Real-time safe (two compiled FKs).
         """
         return K.torch_error_kernel(self._C, self._P, s._s, s._i, q_fb_rad, s._s[K.S_T_TORCH_PLAN:])
-
-
-def _smoothstep(u: float) -> float:
-    """3u^2 - 2u^3: 0 -> 1 with zero slope at both ends."""
-    return u * u * (3.0 - 2.0 * u)

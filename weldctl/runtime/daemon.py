@@ -20,7 +20,7 @@ from weldctl.control.cycle import ENGAGING, HOLD, RELEASING, STOPPING, WELDING, 
 from weldctl.control.gravity import GravityModel
 from weldctl.control.wrench import split_into
 from weldctl.drivers.base import AxisCommand
-from weldctl.drivers.cia402 import DriveState
+from weldctl.drivers.cia402 import CW_ENABLE_OPERATION, DriveState
 from weldctl.errors import DriverError, PlanningError, WeldctlError
 from weldctl.planning.chain import CellKinematics
 from weldctl.planning.moves import SampledMove, held_move, is_held
@@ -41,9 +41,10 @@ from weldctl.runtime.stats import (
     numba_dispatchers,
     numba_signatures,
 )
+from weldctl.runtime.telemetry import TELEMETRY_BUFFER_BYTES
 
-STATES = ("disabled", "enabling", "enabled", "calibrating", "moving", "ready", "engaging", "welding", "releasing",
-          "stopping", "fault")
+# Three 6-axis robots: the size of the compiled cycle's joint vectors (weldctl/control/kernels.py).
+N_AXES = 18
 # Which commands each state accepts; anything else is refused with a message naming the state.
 ACCEPTS = {
     "disabled": {"enable", "gravity"},
@@ -110,7 +111,7 @@ class Daemon:
         self.ipc_max_cycle = -1
         self.engage_settle_n = round(cell.control.engage_settle_s / self.period_s)
         self.engage_settle_cycles = 0  # cycles at the full press so far (engaging -> welding after engage_settle_n)
-        n = 18
+        n = N_AXES
         self.q_fb = np.zeros(n)
         self.q_hold = np.zeros(n)
         self.q_cmd = np.zeros(n)
@@ -130,7 +131,7 @@ class Daemon:
         self._telemetry_closing: list = []  # stopped writers still flushing / exiting (stepped each cycle)
         self.telemetry_service = None  # a TelemetryService started at setup by `weldctl daemon` (else per-file)
         # Two telemetry buffers (one recording, one closing), zeroed here rather than in a `record` command.
-        self._telemetry_buffers = [bytearray(4 << 20), bytearray(4 << 20)]
+        self._telemetry_buffers = [bytearray(TELEMETRY_BUFFER_BYTES), bytearray(TELEMETRY_BUFFER_BYTES)]
         self._plain_cell = None  # to_plain(self.cell) for telemetry headers, cached until `set` changes the cell
         self.compute_us = 0.0
         self.overruns = 0
@@ -708,7 +709,7 @@ class Daemon:
         for j, g in enumerate(self.servos):
             cmd = self.commands[j]
             cmd.pos_cmd_rad[:] = self.q_cmd[6 * j:6 * j + 6]
-            cmd.controlword[:] = 0x0F
+            cmd.controlword[:] = CW_ENABLE_OPERATION
             try:
                 g.write(cmd)
             except DriverError as exc:
@@ -732,7 +733,7 @@ class Daemon:
             closing = self._telemetry_closing
             if closing[0].close_step():
                 done = closing.pop(0)
-                if len(done.buffer) == 4 << 20 and len(self._telemetry_buffers) < 2:
+                if len(done.buffer) == TELEMETRY_BUFFER_BYTES and len(self._telemetry_buffers) < 2:
                     self._telemetry_buffers.append(done.buffer)  # back to the pool
 
     # ------------------------------------------------------------------ views

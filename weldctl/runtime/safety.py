@@ -407,14 +407,6 @@ def check_command(ms: MonitorState, lim: Limits, q_cmd_rad: np.ndarray, cycle: i
     return _cmd_trip(lim, what, a, float(x[a]), float(x_max[a]), unit, cycle)
 
 
-def _over(lim: Limits, what: str, x: np.ndarray, x_max: np.ndarray, unit: str, cycle: int) -> Trip | None:
-    over = np.abs(x) > x_max * (1.0 + COMMAND_RTOL)
-    if not over.any():
-        return None
-    a = int(np.argmax(np.abs(x) / x_max))
-    return _cmd_trip(lim, what, a, float(x[a]), float(x_max[a]), unit, cycle)
-
-
 def _cmd_trip(lim: Limits, what: str, a: int, value: float, limit: float, unit: str, cycle: int) -> Trip:
     robot = lim.robot_names[a // 6]
     return Trip(f"command {robot}.j{a % 6 + 1}", f"{robot} joint {a % 6 + 1} commanded {what} {value:.4g} {unit} "

@@ -35,6 +35,8 @@ FORMAT = "weldctl-telemetry"
 VERSION = 1
 PIPE_BYTES = 1 << 20  # asked for with F_SETPIPE_SZ; Linux caps it at /proc/sys/fs/pipe-max-size
 READ_CHUNK = 1 << 20
+# A recording's preallocated in-memory buffer: records wait there until flush() hands them to the writer.
+TELEMETRY_BUFFER_BYTES = 4 << 20
 
 
 def make_header(period_s: float, config: dict) -> dict:
@@ -311,7 +313,7 @@ class TelemetryWriter:
     that does not fit is dropped and counted in `dropped`. The header is written at construction.
     """
 
-    def __init__(self, sink, *, period_s: float, config: dict, buffer_bytes: int = 4 << 20,
+    def __init__(self, sink, *, period_s: float, config: dict, buffer_bytes: int = TELEMETRY_BUFFER_BYTES,
                  flush_budget_bytes: int = 1 << 20, buffer: bytearray | None = None) -> None:
         """`buffer`: a preallocated bytearray to use (its size is the buffer's; `buffer_bytes` ignored), so a
         recording started inside the cycle does not zero 4 MiB there (~1 ms); free again after close."""
