@@ -27,12 +27,12 @@ import numpy as np
 import pytest
 
 from weldctl.commands.daemon import save_gravity
-from weldctl.commands.demo import DEMO_FIFO_PRIORITY  # the same real-time setup as `weldctl demo`
 from weldctl.config import load_cell
 from weldctl.errors import WeldctlError
 from weldctl.paths import DEFAULT_CELL
 from weldctl.planning.plan import Planner
 from weldctl.runtime.ipc import IpcClient
+from weldctl.runtime.scheduler import DEMO_FIFO_PRIORITY  # the same real-time setup as `weldctl demo`
 from weldctl.scenario import load_scenario
 from weldctl.sim.calibration import simulate_calibration
 from weldctl.sim.cell import cell_toml_with_ports, free_ports

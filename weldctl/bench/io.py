@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from weldctl.commands.demo import DEMO_FIFO_PRIORITY
 from weldctl.errors import WeldctlError
 from weldctl.paths import DEFAULT_CELL
+from weldctl.runtime.scheduler import DEMO_FIFO_PRIORITY
 
 WAIT_MAX_S = 0.0035  # give up waiting for a cycle's TPDOs after this (it is then counted incomplete)
 POLL_SLEEP_S = 0.0001  # between non-blocking reads: a busy spin would take the CPU the simulated cell needs

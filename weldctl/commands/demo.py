@@ -12,14 +12,9 @@ import time
 from pathlib import Path
 
 from weldctl.paths import DEFAULT_CELL
+from weldctl.runtime.scheduler import DEMO_FIFO_PRIORITY
 
 STATE_TIMEOUT_S = 120.0
-# The daemon runs SCHED_FIFO where permitted: on two cores shared with sim-cell (and whatever else runs), a
-# time-shared daemon is preempted for milliseconds (lateness p99 1.3 ms) and overruns; under SCHED_FIFO its
-# lateness p99 was 0.12 ms (`weldctl bench latency --matrix`). The simulated cell runs SCHED_FIFO 10 below
-# it: it stands for hardware, which does not stall for the 30-40 ms its drives' watchdogs take for a lost master
-# (it did, time-shared, while other work loaded both cores). The kernel's RT throttling keeps 5 % for others.
-DEMO_FIFO_PRIORITY = 50
 # The demo's emulated drives wait this long for SYNC and heartbeat (sim-cell's default 40 / 45 ms): on a shared
 # VM the daemon, SCHED_FIFO alone on its CPU, has stood still for 50-165 ms, and the default watchdogs then
 # quick-stop the cell. The stall still shows, in `overruns` and `lateness_us_max`; the fault tests

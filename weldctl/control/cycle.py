@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from weldctl.cell_kinematics import CellKinematics, inv_T
 from weldctl.config import Cell
 from weldctl.control import kernels as K
 from weldctl.control.gravity import GravityModel
@@ -27,7 +28,6 @@ from weldctl.control.impedance import (
 )
 from weldctl.control.wrench import grasp_matrix, newton_euler, v_sharp, w_dagger
 from weldctl.errors import ConfigError
-from weldctl.planning.chain import CellKinematics, inv_T
 from weldctl.workpiece import workpiece_body
 
 # Phases of the cycle; the daemon's state machine maps its states onto these (the kernels use the same).

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from weldctl.cell_kinematics import CellKinematics, translation
 from weldctl.config import Cell
 from weldctl.errors import PlanningError
 from weldctl.paths import repo_relative
-from weldctl.planning.chain import CellKinematics, require, translation
+from weldctl.planning.chain import require
 from weldctl.planning.collision import CellCollision, ClearanceReport
 from weldctl.planning.layout import LayoutProblem, LayoutResult, optimise_layout
 from weldctl.planning.moves import joint_move

@@ -205,8 +205,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--avoid-cpu", type=int, default=-1)
     args = parser.parse_args(argv)
     become_background(args.avoid_cpu)
+    from weldctl.cell_kinematics import CellKinematics
     from weldctl.config import load_cell
-    from weldctl.planning.chain import CellKinematics
 
     kin = CellKinematics(load_cell(args.config))
     _warm_up(kin)

@@ -53,6 +53,13 @@ PR_GET_TIMERSLACK = 30
 CAP_IPC_LOCK = 14  # <linux/capability.h>
 DEFAULT_BUSY_WAIT_S = 0.0003  # see the module docstring: covers the VM's timer wake-up p99 under SCHED_FIFO
 DEFAULT_TIMER_SLACK_NS = 1
+# `weldctl demo` and `weldctl bench io` run the daemon SCHED_FIFO at this priority where permitted: on two
+# cores shared with sim-cell (and whatever else runs), a time-shared daemon is preempted for milliseconds
+# (lateness p99 1.3 ms) and overruns; under SCHED_FIFO its lateness p99 was 0.12 ms (`weldctl bench latency
+# --matrix`). The simulated cell runs SCHED_FIFO 10 below it: it stands for hardware, which does not stall for
+# the 30-40 ms its drives' watchdogs take for a lost master (it did, time-shared, while other work loaded both
+# cores). The kernel's RT throttling keeps 5 % for others.
+DEMO_FIFO_PRIORITY = 50
 POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR",
                 os.SCHED_BATCH: "SCHED_BATCH", os.SCHED_IDLE: "SCHED_IDLE"}
 
