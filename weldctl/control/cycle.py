@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from weldctl.cell_kinematics import CellKinematics, inv_T
 from weldctl.config import Cell
 from weldctl.control import kernels as K
 from weldctl.control.gravity import GravityModel
@@ -28,19 +29,11 @@ from weldctl.control.impedance import (
 from weldctl.control.schedule import InnerSchedule, inner_schedule
 from weldctl.control.wrench import grasp_matrix, newton_euler, v_sharp, w_dagger
 from weldctl.errors import ConfigError
-from weldctl.planning.chain import CellKinematics, inv_T
 from weldctl.workpiece import workpiece_body
 
 # Phases of the cycle; the daemon's state machine maps its states onto these (the kernels use the same).
 HOLD, ENGAGING, WELDING, RELEASING, STOPPING, DONE = K.HOLD, K.ENGAGING, K.WELDING, K.RELEASING, K.STOPPING, K.DONE
 PHASE_NAMES = ("hold", "engaging", "welding", "releasing", "stopping", "done")
-# The contact counts as lost (the adaptive integral freezes) when the pipes press with less than this
-# fraction of a desired compression above CONTACT_MIN_N.
-CONTACT_FRACTION = K.CONTACT_FRACTION
-CONTACT_MIN_N = K.CONTACT_MIN_N
-# Differential IK about the plan: at most this many quasi-Newton steps, converged below this (m and rad).
-IK_ITERATIONS = K.IK_ITERATIONS
-IK_TOLERANCE = K.IK_TOLERANCE
 
 
 def loop_gains(cell: Cell, schedule: InnerSchedule | None = None) -> CoordinationGains:
@@ -249,13 +242,13 @@ class Controller:
         #   near Nyquist (100 Hz). A first-order bilinear stage at wrench_filter_hz = 40 Hz (3x the loop pole,
         #   5x the crossover) cuts that jerk by ~3x (its zero sits at Nyquist) and costs ~8 deg of phase at the
         #   crossover, of a margin of ~40 deg left by the sample delay and the servo lag.
-        #   Stability: the bound sigma < lambda B / (M + lambda B) (SPEC 6) is the unfiltered law's (its exact
+        #   Stability: sigma < lambda B/(M + lambda B) (docs/THEORY.md eq. 52) is the unfiltered law's bound (its exact
         #   limit 1 - exp(-lambda B / M) holds for any stiffness). A unit-DC low-pass adds phase lag
         #   ~ f_crossover / f_corner at the crossover, so it stays harmless only while the corner is well above
         #   the crossover, i.e. in a soft environment. At the cell's grasp stiffness (wrists and contact in series,
         #   ~4.8e3 N/m) the closed discrete loop (one-sample delay) stays stable up to sigma = 0.19 (outer,
         #   B = 65) and 0.26 (inner, B = 90), 0.78..0.83 of the bound, twice the configured 0.01 / 0.1; its
-        #   stiffness limit falls from 1.6e5 N/m to ~2e4 N/m (as an 8 ms servo lag does, SPEC 6), still 4x the
+        #   stiffness limit falls from 1.6e5 to ~2e4 N/m (like an 8 ms servo lag, docs/THEORY.md eq. 53), still 4x the
         #   cell's. So the bound stays necessary but is no longer sufficient near it, nor for stiff grasps:
         #   test_control_impedance.py shows this by eigenvalues and in the time domain.
         # * the torch's grasp-deflection term (robot 1's force x compliance): outside the force loops (only the
@@ -529,10 +522,6 @@ class Controller:
         s.phase = STOPPING
         self._plan_at(s, s.k_frac)
 
-    def stop_distance_samples(self, s: CycleState) -> float:
-        """Plan samples the stop travels from where it began: v0 T / (2 dt)."""
-        return s.stop_v0 * s.stop_T_s / self.period_s / 2.0
-
     def _advance_stop(self, s: CycleState) -> None:
         """Path velocity v0 (1 - 3u^2 + 2u^3), u = t/T: acceleration zero at both ends, jerk bounded
         (6 v0 / T^2 at most): a jerk-limited S-curve in closed form. Distance v0 T / 2."""
@@ -559,8 +548,3 @@ class Controller:
         which only a seam sensor would. Real-time safe (two compiled FKs).
         """
         return K.torch_error_kernel(self._C, self._P, s._s, s._i, q_fb_rad, s._s[K.S_T_TORCH_PLAN:])
-
-
-def _smoothstep(u: float) -> float:
-    """3u^2 - 2u^3: 0 -> 1 with zero slope at both ends."""
-    return u * u * (3.0 - 2.0 * u)

@@ -1,4 +1,4 @@
-"""The optimal initial weld position (SPEC section 4): DATBDMM, FM and GJE indices and an evolutionary search."""
+"""The optimal initial weld position (docs/THEORY.md §4): DATBDMM, FM and GJE indices and an evolutionary search."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import differential_evolution
 
+from weldctl.cell_kinematics import REASONS, CellKinematics, translation
 from weldctl.config import Cell
 from weldctl.errors import PlanningError
-from weldctl.planning.chain import REASONS, CellKinematics, translation
 from weldctl.planning.collision import CellCollision
 from weldctl.planning.trajectory import ObjectTrajectory
 from weldctl.workpiece import workpiece_body
