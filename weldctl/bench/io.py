@@ -59,7 +59,9 @@ def start_sim_cell(config: str | Path, workdir: str | Path, extra_args: tuple[st
     path = cell_toml_with_ports(config, workdir, can_port, ft_ports)
     cmd = [sys.executable, "-m", "weldctl.cli", "sim-cell", "--config", str(path), "--control",
            str(workdir / "sim-cell.sock"), *extra_args]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    from weldctl.runtime.child import child_env
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=child_env())
     fd = proc.stdout.fileno()
     deadline = time.monotonic() + timeout_s
     seen = b""

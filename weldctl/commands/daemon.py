@@ -1,11 +1,19 @@
 """`weldctl daemon`: the real-time controller over the drivers named in the configuration."""
 
+import contextlib
 import logging
 import signal
 import sys
+import time
 from pathlib import Path
 
 from weldctl.paths import DEFAULT_CELL
+
+# States in which the robots move or the arc may be on: a SIGTERM/SIGINT/SIGHUP there (systemctl stop, a closed
+# terminal, the parent `weldctl demo` gone) first stops the weld as the `stop` command would (arc off, every
+# robot along its path), then the daemon exits; in any other state it exits at once.
+MOVING_STATES = ("enabling", "calibrating", "moving", "engaging", "welding", "releasing", "stopping")
+SIGNAL_STOP_TIMEOUT_S = 3.0  # the stop takes stop_decel_s (0.3 s) plus the settle; a lost cell faults it sooner
 
 
 def register(subparsers) -> None:
@@ -40,7 +48,7 @@ def run(args) -> int:
 
     from weldctl.config import load_cell
     from weldctl.drivers import make_sensor, make_servo_group
-    from weldctl.errors import ConfigError
+    from weldctl.errors import ConfigError, WeldctlError
     from weldctl.planning.plan import Plan, Planner
     from weldctl.runtime.clock import MonotonicClock
     from weldctl.runtime.daemon import Daemon, run_forever
@@ -80,13 +88,25 @@ def run(args) -> int:
     # The telemetry writer child, started now so that `record` never spawns a process inside the cycle.
     daemon.telemetry_service = TelemetryService(avoid_cpu=cell.scheduler.cpu)
     notifier = Notifier()
-    stop = {"flag": False}
+    stop = {"signum": 0, "deadline": None}
 
-    def on_signal(signum, frame):
-        stop["flag"] = True
+    def on_signal(signum, frame):  # only noted: the loop acts on it between two cycles (should_stop)
+        stop["signum"] = stop["signum"] or signum
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    def should_stop() -> bool:
+        if not stop["signum"]:
+            return False
+        if stop["deadline"] is None:
+            stop["deadline"] = time.monotonic() + SIGNAL_STOP_TIMEOUT_S
+            if daemon.state in MOVING_STATES and daemon.state != "stopping":
+                print(f"weldctl daemon: signal {signal.Signals(stop['signum']).name} in state {daemon.state}: "
+                      "stopping the weld first", file=sys.stderr, flush=True)
+                with contextlib.suppress(WeldctlError):
+                    daemon.command("stop")
+        return daemon.state not in MOVING_STATES or time.monotonic() > stop["deadline"]
+
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, on_signal)
     server = IpcServer.from_config(cell.scheduler)
     for cmd in ("status", "stats", "enable", "disable", "approach", "weld", "stop", "reset", "record", "set",
                 "calibrate", "calibration", "gravity"):
@@ -101,7 +121,7 @@ def run(args) -> int:
         print(f"weldctl daemon ready on {cell.scheduler.ipc_socket}", flush=True)
         clock = MonotonicClock()
         run_forever(daemon, Scheduler.from_config(cell.scheduler, clock), server, notifier,
-                    max_cycles=args.max_cycles, stop_flag=lambda: stop["flag"])
+                    max_cycles=args.max_cycles, stop_flag=should_stop)
     finally:
         notifier.stopping()
         server.close()

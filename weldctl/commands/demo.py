@@ -45,11 +45,21 @@ def register(subparsers) -> None:
 SPAWN_TIMEOUT_S = 300.0
 
 
-def _spawn(args, log_path: Path, ready: str, timeout_s: float = SPAWN_TIMEOUT_S) -> subprocess.Popen:
-    """Start a weldctl subprocess; wait until it prints `ready` (its stderr goes to log_path)."""
+def _spawn(args, log_path: Path, ready: str, procs: list, timeout_s: float = SPAWN_TIMEOUT_S) -> subprocess.Popen:
+    """Start a weldctl subprocess (appended to `procs` before anything can interrupt, so the stop finds it) that
+    dies with this process; wait until it prints `ready` (its stderr goes to log_path)."""
+    from weldctl.runtime.child import child_env
+
     log = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "weldctl.cli", *args], stdout=subprocess.PIPE, stderr=log,
-                            text=True, start_new_session=True)
+    # An interrupting signal waits until the child is in `procs`: raised between the fork and the append, it
+    # would leave a child no one stops. (Not by blocking the signals: the child would inherit the mask.)
+    _INTERRUPTS.hold = True
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "weldctl.cli", *args], stdout=subprocess.PIPE, stderr=log,
+                                text=True, start_new_session=True, env=child_env())
+        procs.append(proc)
+    finally:
+        _INTERRUPTS.release()
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
@@ -63,15 +73,84 @@ def _spawn(args, log_path: Path, ready: str, timeout_s: float = SPAWN_TIMEOUT_S)
     raise RuntimeError(f"`weldctl {args[0]}` not ready after {timeout_s:g} s: see {log_path}")
 
 
-def _stop(proc: subprocess.Popen | None) -> int | None:
+def _stop(proc: subprocess.Popen | None, timeout_s: float = 15.0) -> int | None:
+    """SIGTERM, wait up to timeout_s, then SIGKILL; the exit code (None without a process)."""
     if proc is None or proc.poll() is not None:
         return None if proc is None else proc.returncode
     proc.send_signal(signal.SIGTERM)
     try:
-        return proc.wait(timeout=15)
+        return proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
+
+
+class _Interrupts:
+    """The demo's stop signals: the first one raises Interrupted in the main thread, at once or, while `hold`
+    is set, when released; a repeat during the stop is only noted."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self.hold = False
+        self.pending = False
+
+    def on_signal(self, signum, frame) -> None:
+        if self.signum:
+            return
+        self.signum = signum
+        if self.hold:
+            self.pending = True
+        else:
+            raise Interrupted(signum)
+
+    def release(self) -> None:
+        self.hold = False
+        if self.pending:
+            self.pending = False
+            raise Interrupted(self.signum)
+
+
+_INTERRUPTS = _Interrupts()
+
+
+class Interrupted(BaseException):
+    """A stop signal (SIGINT, SIGTERM, SIGHUP) reached the demo. Not an Exception: nothing on the way catches it."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# After a stop signal: the daemon's `stop` (arc off, every robot along its path, 0.3 s + settle) may take this
+# long, then every child has INTERRUPT_EXIT_S in all to exit before it is killed (issue: all gone within 5 s).
+INTERRUPT_STOP_S = 2.0
+INTERRUPT_EXIT_S = 2.5
+
+
+def coordinated_stop(sock: Path, say) -> str | None:
+    """The operator's `stop` over the daemon's socket, then wait (up to INTERRUPT_STOP_S) until the robots stand
+    still; the state reached, or None where the daemon does not answer."""
+    from weldctl.errors import WeldctlError
+    from weldctl.runtime.ipc import IpcClient
+
+    deadline = time.monotonic() + INTERRUPT_STOP_S
+    try:
+        with IpcClient(sock, timeout_s=1.0) as client:
+            st = client.call("status")
+            if st["state"] not in ("disabled", "fault"):
+                try:
+                    client.call("stop")
+                except WeldctlError as exc:  # refused in this state (ready, enabled without motion: nothing moves)
+                    say(f"demo: stop: {exc}")
+            while True:
+                st = client.call("status")
+                if st["state"] not in ("stopping", "enabling") or time.monotonic() > deadline:
+                    return st["state"]
+                time.sleep(0.02)
+    except (WeldctlError, OSError, KeyError) as exc:
+        say(f"demo: the daemon does not answer for the stop ({exc})")
+        return None
 
 
 def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
@@ -125,6 +204,26 @@ def cell_overrides(file_cell, scenario_cell, prefix: str = "") -> list[str]:
 
 
 def run(args) -> int:
+    """The demo; on SIGINT, SIGTERM or SIGHUP a coordinated stop, every child gone, exit 128 + the signal."""
+    state = {}
+    _INTERRUPTS.__init__()  # run() may be called more than once in one process (tests)
+    try:
+        previous = {s: signal.signal(s, _INTERRUPTS.on_signal) for s in STOP_SIGNALS}
+    except ValueError:  # not the main thread (a test calling run()): no handlers
+        previous = {}
+    try:
+        return _run(args, state)
+    except Interrupted as exc:
+        print(f"weldctl demo: interrupted by {exc}", file=sys.stderr)
+        if state.get("work") is not None and not args.keep:  # a temporary directory, in RAM on tmpfs
+            shutil.rmtree(state["work"], ignore_errors=True)
+        return 128 + exc.signum
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _run(args, state: dict) -> int:
     import numpy as np
 
     from weldctl.commands.calibrate_ft import calibrate
@@ -142,6 +241,7 @@ def run(args) -> int:
     shm = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="weldctl-demo-", dir=shm))
     work.mkdir(parents=True, exist_ok=True)
+    state["work"] = work
     say = (lambda *a: None) if args.json else (lambda *a: print(*a, file=sys.stderr, flush=True))
     can_port, = free_ports(1)
     sensor_ports = free_ports(2, kind=__import__("socket").SOCK_DGRAM)
@@ -160,6 +260,7 @@ def run(args) -> int:
     sock = work / "weldctl.sock"
     telemetry = work / "telemetry.msgpack"
     cellp = daemon = None
+    procs: list[subprocess.Popen] = []  # every child started, even one interrupted before its ready line
     cpus_before = os.sched_getaffinity(0)
     summary = {}
     completed = False
@@ -177,7 +278,7 @@ def run(args) -> int:
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
                         "--released", "--fifo-priority", "0", "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS),
                         "--cpu", str(cpu_cell)],
-                       work / "sim-cell.log", "sim-cell ready")
+                       work / "sim-cell.log", "sim-cell ready", procs)
         try:  # SCHED_OTHER, so at least ahead of the other time-shared processes on its CPU (needs privilege)
             os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
         except OSError as exc:
@@ -185,7 +286,7 @@ def run(args) -> int:
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
                          "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority),
                          "--cpu", str(cpu_daemon)],
-                        work / "daemon.log", "weldctl daemon ready")
+                        work / "daemon.log", "weldctl daemon ready", procs)
         if cpu_cell >= 0:
             # This process too stays off the daemon's CPU (the daemon's own helper processes already do), as
             # isolcpus would keep housekeeping away: on a kernel without PREEMPT_RT (this VM's runs preempt=none:
@@ -330,8 +431,20 @@ def run(args) -> int:
                   file=sys.stderr)
         except (WeldctlError, OSError, KeyError, TypeError):
             pass
+    except Interrupted as exc:
+        say(f"demo: interrupted by {exc}: stopping the weld, then the processes")
+        if len(procs) >= 2:  # the daemon started: its `stop` (arc off, along the path), as an operator would
+            reached = coordinated_stop(sock, say)
+            summary["stopped_in_state"] = reached
+            say(f"demo: the daemon stopped in state {reached}")
+        deadline = time.monotonic() + INTERRUPT_EXIT_S
+        for p in reversed(procs):  # the daemon before the cell it drives
+            _stop(p, max(0.1, deadline - time.monotonic()))
+        raise
     finally:
         rc_d, rc_c = _stop(daemon), _stop(cellp)
+        for p in procs:  # one interrupted before its ready line
+            _stop(p, 2.0)
         summary["exit_codes"] = {"daemon": rc_d, "sim_cell": rc_c}
         with contextlib.suppress(OSError):  # main() may run inside a longer-lived process (the tests)
             os.sched_setaffinity(0, cpus_before)

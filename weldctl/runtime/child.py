@@ -11,12 +11,20 @@ message when it dies. `Child.poll_exit()` reaps without blocking; `Child.close()
 
 Framing on both pipes: `frame(payload)` = u32 little-endian length + payload (msgpack), and `FrameReader`
 reassembles frames from whatever the non-blocking reads return.
+
+Every process the project starts dies with its parent: the parent puts its pid in the child's environment
+(`child_env`, `PARENT_PID_ENV`) and the child, first thing, asks the kernel for a signal when that parent
+goes (`die_with_parent`, PR_SET_PDEATHSIG), then checks it has not gone already. Sessions of their own keep
+a terminal's Ctrl-C from the children; this keeps a SIGKILL of the parent from leaving them running (the
+drives enabled, the weld going on). Started by systemd (no such variable) nothing changes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import signal
 import struct
 import sys
 import time
@@ -24,6 +32,33 @@ import time
 from weldctl.errors import WeldctlError
 
 _LEN = struct.Struct("<I")
+PARENT_PID_ENV = "WELDCTL_PARENT_PID"  # set by the spawner to its own pid; read (and removed) by die_with_parent
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def child_env(env: dict | None = None) -> dict:
+    """The environment for a child that must die with this process (see `die_with_parent`)."""
+    return {**(os.environ if env is None else env), PARENT_PID_ENV: str(os.getpid())}
+
+
+def die_with_parent(signum: int = signal.SIGTERM) -> bool:
+    """In a child started with `child_env`: the kernel sends `signum` when the parent (its spawning thread)
+    ends. Exits at once (status 128 + signum) if the parent is already gone: it may have died between the
+    fork and this call, before the request was in place. The variable is removed so that a grandchild started
+    otherwise does not inherit a stale parent. False (nothing done) without the variable or off Linux."""
+    value = os.environ.pop(PARENT_PID_ENV, None)
+    if not value:
+        return False
+    try:
+        expected = int(value)
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0) != 0:
+            return False
+    except (ValueError, OSError, AttributeError):
+        return False
+    if os.getppid() != expected:
+        os._exit(128 + int(signum))
+    return True
 MAX_FRAME_BYTES = 64 << 20  # a longer length prefix means a corrupt stream
 
 
@@ -67,7 +102,7 @@ class Child:
         err_r, err_w = os.pipe()
         actions = [(os.POSIX_SPAWN_DUP2, in_r, 0), (os.POSIX_SPAWN_DUP2, out_w, 1), (os.POSIX_SPAWN_DUP2, err_w, 2)]
         try:
-            self.pid = os.posix_spawn(sys.executable, argv, os.environ, file_actions=actions, setsid=True,
+            self.pid = os.posix_spawn(sys.executable, argv, child_env(), file_actions=actions, setsid=True,
                                       setsigmask=(), scheduler=(os.SCHED_OTHER, os.sched_param(0)))
         except OSError as exc:
             for fd in (in_w, out_r, err_r):

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 
 from weldctl.errors import WeldctlError
-from weldctl.runtime.child import Child, FrameReader, become_background, frame
+from weldctl.runtime.child import Child, FrameReader, become_background, die_with_parent, frame
 
 N_AXES = 18
 _VECTORS = ("q_start", "q_goal", "vel_max", "acc_max", "jerk_max")
@@ -204,6 +204,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--config", required=True)
     parser.add_argument("--avoid-cpu", type=int, default=-1)
     args = parser.parse_args(argv)
+    die_with_parent()
     become_background(args.avoid_cpu)
     from weldctl.config import load_cell
     from weldctl.planning.chain import CellKinematics

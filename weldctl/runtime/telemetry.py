@@ -20,6 +20,7 @@ import fcntl
 import io
 import os
 import select
+import signal
 import struct
 import sys
 import time
@@ -29,7 +30,7 @@ from pathlib import Path
 import msgpack
 
 from weldctl.errors import WeldctlError
-from weldctl.runtime.child import Child, FrameReader, become_background, frame
+from weldctl.runtime.child import Child, FrameReader, become_background, die_with_parent, frame
 
 FORMAT = "weldctl-telemetry"
 VERSION = 1
@@ -581,6 +582,16 @@ def _writer_main(argv: list[str]) -> int:
     parser.add_argument("--service", action="store_true", help="serve framed OPEN/DATA/CLOSE requests")
     parser.add_argument("--avoid-cpu", type=int, default=-1)
     args = parser.parse_args(argv)
+    if die_with_parent(signal.SIGTERM):
+        parent_pid = os.getppid()
+
+        def on_term(signum, frame):
+            # The daemon gone, its pipe ends (EOF) after the records it holds: write those, then exit. A
+            # SIGTERM from anyone else while the daemon lives ends the writer as usual.
+            if os.getppid() == parent_pid:
+                raise SystemExit(128 + signum)
+
+        signal.signal(signal.SIGTERM, on_term)
     become_background(args.avoid_cpu)
     stdin = sys.stdin.buffer.raw if hasattr(sys.stdin.buffer, "raw") else sys.stdin.buffer
     if args.service:
