@@ -36,6 +36,13 @@ _ID11 = tuple(b"%03X" % i for i in range(0x800))  # the %03X text of every stand
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TS_CMSG_BYTES = socket.CMSG_SPACE(16)  # struct timespec on 64-bit Linux
 _TIMESPEC = struct.Struct("qq")
+# A master that writes one frame per send() with Nagle on (python-can's socketcand client by default, canopen
+# on top of it) sends its RPDO, and then holds the SYNC behind it until that segment is ACKed. The receiving
+# kernel delays the ACK of a segment it has nothing to answer to (an RPDO) by up to 40 ms (TCP_ATO_MIN), so
+# the SYNC came 40 ms late and the drives saw SYNC loss. Quick ACKs on every socket, set again after each
+# read and write (the kernel drops back to delayed ACKs once it sees request/answer traffic), release the SYNC
+# within a loopback round trip.
+TCP_QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 
 
 class _Client:
@@ -148,6 +155,8 @@ class SocketcandServer:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if TCP_QUICKACK is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
         if self.rx_timestamps:
             try:
                 sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
@@ -181,6 +190,7 @@ class SocketcandServer:
                             now_s = t_rx
             else:
                 chunk = c.sock.recv(65536)
+            self._quickack(c)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
@@ -209,10 +219,12 @@ class SocketcandServer:
         while True:
             start = buf.find(b"<", pos)
             if start < 0:
-                if pos < n:
+                if pos < n and buf[pos:n].strip():
                     self.counters["malformed"] += 1
                 buf.clear()
                 return
+            if start > pos and buf[pos:start].strip():  # bytes between elements: counted however they came
+                self.counters["malformed"] += 1
             end = buf.find(b">", start)
             if end < 0:
                 if n - start > MAX_COMMAND_CHARS:
@@ -242,8 +254,11 @@ class SocketcandServer:
         ids = []
         patterns = drive_bus.watched_patterns()
         syncs = []  # buffer offsets of the SYNC elements: every pattern but the last (heartbeats) is a SYNC's
+        # Only whole elements: a SYNC split over two reads (a master writing a frame at a time, or a segment
+        # boundary) arrived with its last byte, and is noted once, then.
+        end = buf.rfind(b">") + 1
         for p, pattern in enumerate(patterns):  # `< send 080 `, `< send 7`: C-speed scans, no parsing
-            pos = buf.find(pattern)
+            pos = buf.find(pattern, 0, end)
             while pos >= 0:
                 head = buf[pos + 7:pos + 11]
                 if head[3:4] == b" ":  # a standard identifier, %03X
@@ -254,7 +269,7 @@ class SocketcandServer:
                     else:
                         if p < len(patterns) - 1:
                             syncs.append(pos)
-                pos = buf.find(pattern, pos + 7)
+                pos = buf.find(pattern, pos + 7, end)
         if ids:
             drive_bus.note_arrivals(ids, now_s)
         if len(syncs) > 1:
@@ -348,11 +363,17 @@ class SocketcandServer:
                 c.held.append(elem)
             self.counters["frames_out"] += 1
 
+    def _quickack(self, c: _Client) -> None:
+        """ACK what comes in at once (see TCP_QUICKACK above). Raises OSError on a dead socket."""
+        if TCP_QUICKACK is not None:
+            c.sock.setsockopt(socket.IPPROTO_TCP, TCP_QUICKACK, 1)
+
     def _flush(self, c: _Client) -> None:
         if not c.outbuf:
             return
         try:
             sent = c.sock.send(c.outbuf)
+            self._quickack(c)
         except (BlockingIOError, InterruptedError):
             sent = 0
         except OSError:
@@ -414,6 +435,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--poll-s", type=float, default=0.0005, help="selector wait per loop iteration")
     args = ap.parse_args(argv)
+    if argv is None:  # a process of its own: it dies with the test or tool that started it
+        from weldctl.runtime.child import die_with_parent
+
+        die_with_parent()
     cfg = DriveConfig(servo_bandwidth_hz=args.bandwidth_hz, damping=args.damping,
                       sync_timeout_factor=args.sync_timeout_factor, seed=args.seed)
     channels = [c for c in args.channels.split(",") if c]

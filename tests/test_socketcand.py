@@ -237,6 +237,7 @@ def test_own_master_end_to_end_over_socketcand(server):
 
 def _raw_client(server, channel):
     s = socket.create_connection(("127.0.0.1", server.port))
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # one sendall, one segment (Nagle would merge them)
     s.setblocking(False)
     got = b""
     for text in (b"", f"< open {channel} >".encode(), b"< rawmode >"):
@@ -291,7 +292,8 @@ def test_elements_in_one_segment_or_one_per_segment_give_the_same_answers():
     assert sorted(re.findall(rb"<[^>]*>", answers[0])) == sorted(re.findall(rb"<[^>]*>", answers[1]))
     assert counters[0] == counters[1]
     assert b"< frame 581 T 4B416000" in answers[0]  # the SDO upload of 0x6041 (2 bytes) was answered
-    assert counters[0]["frames_in"] == 8 and counters[0]["malformed"] == 4
+    # Malformed: the four bad elements and the junk between two elements, in one segment or alone.
+    assert counters[0]["frames_in"] == 8 and counters[0]["malformed"] == 5
 
 
 def test_poll_without_step_all_steps_only_the_buses_that_got_frames():
