@@ -403,6 +403,8 @@ def load_cell(path: str | Path | None = None, overrides: dict | None = None) -> 
         raise ConfigError(f"{path}: no such configuration file") from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(f"{path}: cannot read the configuration file: {exc.strerror or exc}") from exc
     if overrides:
         table = merge(table, overrides)
     for key in ("source", "base_dir"):

@@ -116,8 +116,10 @@ def load_scenario(name_or_path: str = "paper", cell_path: str | Path | None = No
         table = tomllib.loads(path.read_text())
     except FileNotFoundError as exc:
         raise ConfigError(f"{path}: no such scenario (looked in {SCENARIO_DIR})") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(f"{path}: cannot read the scenario: {exc.strerror or exc}") from exc
     overrides = table.pop("cell", {})
     if control_mode is not None:
         overrides = {**overrides, "control": {**overrides.get("control", {}), "mode": control_mode}}

@@ -69,10 +69,11 @@ def run(args) -> int:
         cell = replace(cell, scheduler=replace(cell.scheduler, fifo_priority=args.fifo_priority))
     if args.cpu is not None:
         cell = replace(cell, scheduler=replace(cell.scheduler, cpu=args.cpu))
-    plan = Plan.load(args.plan) if args.plan else Planner(cell).plan()
     # A calibration file that is missing is a cell not yet calibrated (first start: run `weldctl calibrate-ft`,
-    # which saves it here); one that exists but is malformed is a configuration error, and nothing starts.
+    # which saves it here); one that exists but is malformed is a configuration error, and nothing starts
+    # (checked before planning, which takes seconds).
     gravity = load_gravity(args.gravity) if args.gravity and Path(args.gravity).exists() else None
+    plan = Plan.load(args.plan) if args.plan else Planner(cell).plan()
     if gravity is None:
         print(f"weldctl daemon: warning: no wrist-sensor calibration{' at ' + args.gravity if args.gravity else ''}: "
               "wrenches include gripper weight and bias until `weldctl calibrate-ft` runs", file=sys.stderr)

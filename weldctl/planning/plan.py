@@ -53,21 +53,98 @@ class Plan:
         out.mkdir(parents=True, exist_ok=True)
         np.savez(out / "plan.npz", **{k: getattr(self, k) for k in self.NPZ_KEYS})
         np.savez(out / "approach.npz", q=self.approach_q)
-        (out / "plan.json").write_text(json.dumps(self.summary, indent=2) + "\n")
+        summary = {"format": PLAN_FORMAT, "version": PLAN_VERSION, **self.summary}
+        (out / "plan.json").write_text(json.dumps(summary, indent=2) + "\n")
 
     @classmethod
     def load(cls, out_dir: str | Path) -> Plan:
-        """A plan written by `save` (the daemon starts from one instead of planning again)."""
+        """A plan written by `save` (the daemon starts from one instead of planning again). PlanningError, one
+        line naming the file and what is wrong, for a directory that is missing, incomplete, damaged
+        (truncated, bytes changed), of another kind or of another version."""
         out = Path(out_dir)
+        if not out.is_dir():
+            raise PlanningError(f"{out}: not a plan directory (`weldctl plan --out DIR` writes one)")
+        arrays = _load_npz(out / "plan.npz", cls.NPZ_KEYS)
+        approach = _load_npz(out / "approach.npz", ("q",))["q"]
+        path = out / "plan.json"
         try:
-            with np.load(out / "plan.npz") as z:
-                arrays = {k: z[k] for k in cls.NPZ_KEYS}
-            with np.load(out / "approach.npz") as z:
-                approach = z["q"]
-            summary = json.loads((out / "plan.json").read_text())
-        except (OSError, KeyError, ValueError) as exc:
-            raise PlanningError(f"{out}: not a complete plan directory ({exc})") from exc
+            summary = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise PlanningError(f"{path}: not a plan summary ({_why(exc)})") from None
+        if not isinstance(summary, dict):
+            raise PlanningError(f"{path}: not a plan summary (a JSON object expected, got {type(summary).__name__})")
+        if summary.get("format", PLAN_FORMAT) != PLAN_FORMAT:
+            raise PlanningError(f"{path}: format {summary['format']!r}, not a weldctl plan ({PLAN_FORMAT!r})")
+        if summary.get("version", PLAN_VERSION) != PLAN_VERSION:  # plans saved before the field: version 1
+            raise PlanningError(f"{path}: plan version {summary['version']!r}, this weldctl reads version "
+                                f"{PLAN_VERSION}: plan again with `weldctl plan --out {out}`")
+        summary = {k: v for k, v in summary.items() if k not in ("format", "version")}
+        _check_plan_arrays(out / "plan.npz", arrays, approach, out / "approach.npz")
         return cls(**arrays, approach_q=approach, summary=summary)
+
+
+PLAN_FORMAT = "weldctl-plan"
+PLAN_VERSION = 1
+
+
+def _why(exc: BaseException) -> str:
+    """An exception as one short line (the type where the message is empty)."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}"[:200] if text else type(exc).__name__
+
+
+def _load_npz(path: Path, keys) -> dict:
+    """The named arrays of an .npz file (no pickles); PlanningError naming the file otherwise."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise PlanningError(f"{path}: not an .npz archive (a single array)")
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise PlanningError(f"{path}: not a complete plan: no array {missing[0]!r}")
+            return {k: z[k] for k in keys}
+    except PlanningError:
+        raise
+    except FileNotFoundError:
+        raise PlanningError(f"{path}: missing: not a complete plan directory") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError, NotImplementedError) as exc:
+        # numpy and zipfile report damage in many ways: a truncated archive, a bad CRC, a broken header
+        raise PlanningError(f"{path}: damaged or not a plan archive ({_why(exc)})") from None
+
+
+def _check_plan_arrays(path: Path, a: dict, approach: np.ndarray, approach_path: Path) -> None:
+    """Shapes, kinds and finiteness of a loaded plan, so a damaged or foreign file fails here with its name
+    rather than later inside the controller."""
+    def bad(key, what):
+        raise PlanningError(f"{path}: array {key!r} {what}")
+
+    for k in ("t", "theta", "q", "T_workpiece_world", "T_base_world", "T_tcp_flange", "T_flange_world",
+              "pipe_radii"):
+        if a[k].dtype.kind not in "fi":
+            bad(k, f"is of kind {a[k].dtype}, numbers expected")
+        if not np.isfinite(a[k]).all():
+            bad(k, "holds values that are not finite")
+    n = a["t"].shape[0] if a["t"].ndim == 1 else -1
+    if n < 2:
+        bad("t", f"has shape {a['t'].shape}, (N >= 2,) expected")
+    robots = a["T_base_world"].shape[0] if a["T_base_world"].ndim == 3 else 0
+    expect = {"theta": (n,), "q": (n, a["q"].shape[1] if a["q"].ndim == 2 else -1),
+              "T_workpiece_world": (n, 4, 4), "T_base_world": (robots, 4, 4), "T_tcp_flange": (robots, 4, 4),
+              "T_flange_world": (n, robots, 4, 4), "pipe_radii": (2,), "urdf": (robots,), "flange_frame": (robots,)}
+    for k, shape in expect.items():
+        if a[k].shape != shape or robots < 1:
+            bad(k, f"has shape {a[k].shape}, {shape} expected (t has {n} samples)")
+    if not np.all(np.diff(a["t"]) > 0):
+        bad("t", "is not increasing")
+    for k in ("urdf", "flange_frame"):
+        if a[k].dtype.kind != "U":
+            bad(k, f"is of kind {a[k].dtype}, text expected")
+    if approach.ndim != 2 or approach.shape[1] != a["q"].shape[1] or approach.dtype.kind not in "fi" \
+            or not np.isfinite(approach).all():
+        raise PlanningError(f"{approach_path}: array 'q' has shape {approach.shape} ({approach.dtype}), finite "
+                            f"(M, {a['q'].shape[1]}) expected")
 
 
 class Planner:

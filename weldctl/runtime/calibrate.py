@@ -317,8 +317,16 @@ def load_calibration(path) -> tuple[GravityModel, GravityModel]:
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ConfigError(f"{path}: not a sensor calibration file ({exc})") from None
+        raise ConfigError(f"{path}: not a sensor calibration file ({' '.join(str(exc).split())})") from None
+    if isinstance(data, dict) and data.get("format", CALIBRATION_FORMAT) != CALIBRATION_FORMAT:
+        raise ConfigError(f"{path}: format {data['format']!r}, not a sensor calibration ({CALIBRATION_FORMAT!r})")
+    if isinstance(data, dict) and data.get("version", 1) != 1:
+        raise ConfigError(f"{path}: calibration version {data['version']!r}, this weldctl reads version 1: "
+                          "run `weldctl calibrate-ft` again")
     return models_from_plain(data, str(path))
+
+
+CALIBRATION_FORMAT = "weldctl-ft-calibration"
 
 
 def models_from_plain(data, where: str) -> tuple[GravityModel, GravityModel]:

@@ -521,7 +521,15 @@ class TelemetryReader:
         self._fed = 0
         self._pos = 0
         self.trailing_bytes = 0
-        header = next(self._objects(), None)
+        try:
+            header = next(self._objects(), None)
+        except WeldctlError:
+            self.close()
+            raise
+        if header is None:
+            self.close()
+            what = "empty" if self._fed == 0 else f"truncated inside its header ({self._fed} bytes)"
+            raise WeldctlError(f"{self.name}: {what}: not a complete weldctl telemetry stream")
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             self.close()
             raise WeldctlError(f"{self.name}: not a weldctl telemetry stream (no {FORMAT!r} header)")
@@ -532,16 +540,31 @@ class TelemetryReader:
         self.header = header
 
     def _objects(self) -> Iterator[object]:
+        """Every msgpack object of the stream; WeldctlError naming the stream and byte where it is damaged
+        (msgpack raises several types on bytes that are not msgpack: none gets through as a traceback)."""
         while True:
-            for obj in self._unpacker:
-                self._pos = self._unpacker.tell()
-                yield obj
-            chunk = self._stream.read(READ_CHUNK)
+            try:
+                for obj in self._unpacker:
+                    self._pos = self._unpacker.tell()
+                    yield obj
+            except GeneratorExit:
+                raise
+            except Exception as exc:  # noqa: BLE001  (FormatError, StackError, ExtraData, ValueError, ...)
+                raise WeldctlError(f"{self.name}: damaged at byte {self._pos}: not msgpack past there "
+                                   f"({type(exc).__name__})") from None
+            try:
+                chunk = self._stream.read(READ_CHUNK)
+            except OSError as exc:
+                raise WeldctlError(f"{self.name}: read failed: {exc}") from None
             if not chunk:
                 self.trailing_bytes = self._fed - self._pos
                 return
             self._fed += len(chunk)
-            self._unpacker.feed(chunk)
+            try:
+                self._unpacker.feed(chunk)
+            except msgpack.BufferFull:  # a length prefix claiming more than the 100 MiB buffer: damage
+                raise WeldctlError(f"{self.name}: damaged at byte {self._pos}: an object larger than "
+                                   "the reader's buffer") from None
 
     def __iter__(self) -> Iterator[dict]:
         for obj in self._objects():
