@@ -631,6 +631,11 @@ class SimCell:
         if not isinstance(path, str):
             raise WeldctlError("truth_save: path must be a string")
         rows = self.truth()
+        since = args.get("since_mono")  # only the rows from then on (`weldctl soak`: one weld, not 5 minutes)
+        if since is not None:
+            if not isinstance(since, int | float):
+                raise WeldctlError("truth_save: since_mono must be a number (CLOCK_MONOTONIC seconds)")
+            rows = rows[rows[:, 0] >= since]
         try:
             np.savez(path, rows=rows, columns=np.array(TRUTH_COLUMNS))
         except OSError as exc:

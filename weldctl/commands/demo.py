@@ -205,6 +205,12 @@ def cell_overrides(file_cell, scenario_cell, prefix: str = "") -> list[str]:
 
 def run(args) -> int:
     """The demo; on SIGINT, SIGTERM or SIGHUP a coordinated stop, every child gone, exit 128 + the signal."""
+    return interruptible(_run, args, "demo")
+
+
+def interruptible(body, args, name: str) -> int:
+    """body(args, state) with the stop signals turned into Interrupted (body stops its children on it); the
+    exit status 128 + the signal then, and state["work"] (its temporary directory) removed unless --keep."""
     state = {}
     _INTERRUPTS.__init__()  # run() may be called more than once in one process (tests)
     try:
@@ -212,9 +218,9 @@ def run(args) -> int:
     except ValueError:  # not the main thread (a test calling run()): no handlers
         previous = {}
     try:
-        return _run(args, state)
+        return body(args, state)
     except Interrupted as exc:
-        print(f"weldctl demo: interrupted by {exc}", file=sys.stderr)
+        print(f"weldctl {name}: interrupted by {exc}", file=sys.stderr)
         if state.get("work") is not None and not args.keep:  # a temporary directory, in RAM on tmpfs
             shutil.rmtree(state["work"], ignore_errors=True)
         return 128 + exc.signum

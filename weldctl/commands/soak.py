@@ -1,0 +1,274 @@
+"""`weldctl soak`: the daemon and the simulated cell as separate processes welding the seam back to back, with
+per-weld figures (completed or the fault, overruns, late wake-ups, plant-truth force error, the daemon's RSS and
+open descriptors at each weld's start, telemetry records against cycles)."""
+
+import json
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from weldctl.commands.demo import (
+    DEMO_FIFO_PRIORITY,
+    DEMO_WATCHDOG_FLOOR_MS,
+    INTERRUPT_EXIT_S,
+    SIM_CELL_NICE,
+    STATE_TIMEOUT_S,
+    Interrupted,
+    _spawn,
+    _stop,
+    coordinated_stop,
+    interruptible,
+    sim_cell_figures,
+    weld_truth,
+)
+from weldctl.paths import DEFAULT_CELL
+
+# A cycle whose start came this much after the one before (1.5 periods) woke up late: its neighbour's slot ran
+# long or the process stood still.
+LATE_WAKEUP_FACTOR = 1.5
+SETUP_ATTEMPTS = 3
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("soak", help="sim-cell + daemon welding back to back; per-weld figures")
+    parser.add_argument("--config", default=str(DEFAULT_CELL))
+    parser.add_argument("--scenario", default="paper")
+    parser.add_argument("--welds", type=int, default=20, metavar="N", help="stop after N welds (default 20)")
+    parser.add_argument("--minutes", type=float, metavar="M", help="stop starting welds after M minutes")
+    parser.add_argument("--keep", metavar="DIR", help="keep the run's files (plan, telemetry, logs) here")
+    parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N")
+    parser.add_argument("--json", action="store_true")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """The soak; interrupted (SIGINT, SIGTERM, SIGHUP) it stops the weld and the processes as the demo does."""
+    return interruptible(_run, args, "soak")
+
+
+def process_figures(pid: int) -> dict:
+    """The resident set (MiB) and the open descriptors of a process, from /proc."""
+    rss_kib = None
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                rss_kib = int(line.split()[1])
+    return {"rss_mib": None if rss_kib is None else rss_kib / 1024, "fds": len(os.listdir(f"/proc/{pid}/fd"))}
+
+
+def weld_figures(records: list[dict], period_s: float) -> dict:
+    """From one weld's telemetry: cycles spanned, records, missing cycles, late wake-ups and the largest gap."""
+    cycles = [r["cycle"] for r in records]
+    t = [r["t_mono"] for r in records]
+    gaps = [b - a for a, b in zip(t, t[1:], strict=False)]
+    return {"records": len(records), "cycles": cycles[-1] - cycles[0] + 1 if cycles else 0,
+            "late_wakeups": sum(g > LATE_WAKEUP_FACTOR * period_s for g in gaps),
+            "max_gap_ms": 1e3 * max(gaps) if gaps else None}
+
+
+def _run(args, state: dict) -> int:
+    from weldctl.commands.calibrate_ft import calibrate
+    from weldctl.config import load_cell
+    from weldctl.errors import WeldctlError
+    from weldctl.planning.plan import Planner
+    from weldctl.runtime.ipc import IpcClient
+    from weldctl.runtime.telemetry import read_telemetry
+    from weldctl.scenario import load_scenario
+    from weldctl.sim.cell import cell_toml_with_ports, free_ports
+
+    if args.welds < 1 or (args.minutes is not None and args.minutes <= 0):
+        print(f"weldctl soak: --welds = {args.welds} must be >= 1 and --minutes = {args.minutes} > 0",
+              file=sys.stderr)
+        return 2
+    shm = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="weldctl-soak-", dir=shm))
+    work.mkdir(parents=True, exist_ok=True)
+    state["work"] = work
+    say = (lambda *a: None) if args.json else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    can_port, = free_ports(1)
+    cell_path = cell_toml_with_ports(args.config, work, can_port, free_ports(2, kind=socket.SOCK_DGRAM))
+    scenario = load_scenario(args.scenario, cell_path)
+    cell = load_cell(cell_path)
+    period_s = cell.scheduler.period_s
+    goal_n = cell.control.h_int_des[2]
+    say(f"soak: planning the weld ({work})")
+    Planner(scenario.cell).plan(optimise=False).save(work / "plan")
+    sock = work / "weldctl.sock"
+    procs: list = []
+    welds: list[dict] = []
+    setup_faults: list[str] = []  # enable / calibrate-ft attempts that failed before the first weld
+    cpus_before = os.sched_getaffinity(0)
+    t_start = time.monotonic()
+    stopped_by = None
+    try:
+        cpus = sorted(cpus_before)
+        cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
+        say("soak: starting sim-cell and the daemon")  # placed as the demo places them (weldctl/commands/demo.py)
+        cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
+                        str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
+                        "--released", "--fifo-priority", "0", "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS),
+                        "--cpu", str(cpu_cell)], work / "sim-cell.log", "sim-cell ready", procs)
+        try:
+            os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
+        except OSError as exc:
+            say(f"soak: sim-cell stays at nice 0 ({exc})")
+        daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket", str(sock),
+                         "--gravity", str(work / "gravity.json"), "--fifo-priority", str(args.fifo_priority),
+                         "--cpu", str(cpu_daemon)], work / "daemon.log", "weldctl daemon ready", procs)
+        if cpu_cell >= 0:
+            try:
+                os.sched_setaffinity(0, {cpu_cell})
+            except OSError as exc:
+                say(f"soak: stays on every CPU ({exc})")
+        with IpcClient(sock, timeout_s=5.0) as client, IpcClient(work / "sim-cell.sock", timeout_s=5.0) as sim:
+            def wait_for(states, label, fault_ok=False):
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < STATE_TIMEOUT_S:
+                    st = client.call("status")
+                    if st["state"] in states:
+                        return st
+                    if st["state"] == "fault" and not fault_ok:
+                        raise WeldctlError(f"daemon fault in {label}: {st['fault']['message']}")
+                    if st.get("approach_error"):
+                        raise WeldctlError(st["approach_error"])
+                    time.sleep(0.2)
+                raise WeldctlError(f"{label}: still {st['state']} after {STATE_TIMEOUT_S:g} s")
+
+            for attempt in range(SETUP_ATTEMPTS):  # enable and calibrate-ft: set-up, not a weld
+                try:
+                    client.call("enable")
+                    wait_for({"enabled"}, "enable")
+                    calibrate(client, scenario.cell, 10, work / "gravity.json")
+                    break
+                except WeldctlError as exc:
+                    setup_faults.append(str(exc))
+                    say(f"soak: set-up attempt {attempt + 1} failed: {exc}")
+                    if attempt + 1 == SETUP_ATTEMPTS:
+                        raise
+                    wait_for({"fault", "enabled", "disabled", "ready"}, "the stop after a failed set-up",
+                             fault_ok=True)
+                    client.call("reset" if client.call("status")["state"] == "fault" else "disable")
+            sim.call("grasp")
+            while len(welds) < args.welds:
+                if args.minutes is not None and time.monotonic() - t_start > 60.0 * args.minutes:
+                    stopped_by = "minutes"
+                    break
+                k = len(welds)
+                tel = work / f"telemetry-{k:03d}.msgpack"
+                w = {"weld": k, **{f"daemon_{key}": v for key, v in process_figures(daemon.pid).items()}}
+                stats0 = client.call("stats")
+                t0 = time.monotonic()
+                client.call("record", path=str(tel))
+                try:
+                    client.call("approach")
+                    wait_for({"ready"}, "approach")
+                    client.call("weld")
+                    wait_for({"welding"}, "engage")
+                    wait_for({"releasing"}, "weld")
+                    wait_for({"ready"}, "release")
+                    w["completed"], w["fault"] = True, None
+                except WeldctlError as exc:
+                    w["completed"], w["fault"] = False, str(exc)
+                client.call("record")
+                stats1 = client.call("stats")
+                st = client.call("status")
+                deadline = time.monotonic() + STATE_TIMEOUT_S
+                while st["telemetry_closing"] and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    st = client.call("status")
+                w["duration_s"] = time.monotonic() - t0
+                w["overruns"] = stats1["overruns"] - stats0["overruns"]
+                w["telemetry_dropped"] = st["telemetry_dropped"]
+                _, records = read_telemetry(tel)
+                w.update(weld_figures(records, period_s))
+                welding = [r for r in records if r["state"] == "welding"]
+                if welding:
+                    sim.call("truth_save", path=str(work / "truth.npz"), since_mono=records[0]["t_mono"])
+                    truth = weld_truth(work / "truth.npz", welding, scenario.cell, goal_n)
+                    w["rms_internal_force_error_n"] = truth["rms_internal_force_error_n"]
+                    w["max_internal_force_error_n"] = truth["max_internal_force_error_n"]
+                    w["max_torch_error_m"] = truth["max_torch_error_m"]
+                if not args.keep:
+                    tel.unlink(missing_ok=True)
+                welds.append(w)
+                say(_weld_line(w))
+                if not w["completed"]:  # a fault: reset, enable and go on where the cell allows it
+                    try:
+                        client.call("reset")
+                        client.call("enable")
+                        wait_for({"enabled"}, "enable after a fault")
+                    except WeldctlError as exc:
+                        stopped_by = f"no recovery from the fault: {exc}"
+                        break
+            sim_status = sim.call("status")
+        stopped_by = stopped_by or "welds"
+    except Interrupted:
+        say("soak: interrupted: stopping the weld, then the processes")
+        if len(procs) >= 2:
+            coordinated_stop(sock, say)
+        deadline = time.monotonic() + INTERRUPT_EXIT_S
+        for p in reversed(procs):
+            _stop(p, max(0.1, deadline - time.monotonic()))
+        raise
+    except (WeldctlError, RuntimeError, OSError) as exc:
+        print(f"weldctl soak: {exc}", file=sys.stderr)
+        stopped_by = f"error: {exc}"
+        sim_status = None
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        try:
+            os.sched_setaffinity(0, cpus_before)
+        except OSError:
+            pass
+    summary = _totals(welds)
+    summary.update(stopped_by=stopped_by, setup_faults=setup_faults, wall_s=time.monotonic() - t_start, welds=welds,
+                   sim_cell=sim_cell_figures(sim_status) if sim_status else None,
+                   exit_codes=[p.returncode for p in procs], work_dir=str(work) if args.keep else None)
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_total_line(summary))
+    return 0 if welds and summary["faults"] == 0 and stopped_by in ("welds", "minutes") else 1
+
+
+def _totals(welds: list[dict]) -> dict:
+    """Totals over the welds; growth of the daemon's RSS and descriptors counted from the second weld's start
+    (the first weld warms buffers and caches up)."""
+    done = [w for w in welds if w["completed"]]
+    out = {"welds_run": len(welds), "completed": len(done), "faults": len(welds) - len(done),
+           "fault_messages": [w["fault"] for w in welds if w["fault"]],
+           "overruns": sum(w["overruns"] for w in welds), "late_wakeups": sum(w["late_wakeups"] for w in welds),
+           "records": sum(w["records"] for w in welds), "cycles": sum(w["cycles"] for w in welds),
+           "telemetry_dropped": sum(w["telemetry_dropped"] for w in welds)}
+    errs = [w["max_internal_force_error_n"] for w in done if w.get("max_internal_force_error_n") is not None]
+    out["max_internal_force_error_n"] = max(errs) if errs else None
+    rms = [w["rms_internal_force_error_n"] for w in done if w.get("rms_internal_force_error_n") is not None]
+    out["rms_internal_force_error_n_range"] = [min(rms), max(rms)] if rms else None
+    later = welds[1:]
+    out["rss_growth_mib_after_first"] = (max(w["daemon_rss_mib"] for w in later) - later[0]["daemon_rss_mib"]) \
+        if later else None
+    out["fd_growth_after_first"] = (max(w["daemon_fds"] for w in later) - later[0]["daemon_fds"]) if later else None
+    return out
+
+
+def _weld_line(w: dict) -> str:
+    force = (f"force error rms {w['rms_internal_force_error_n']:.4f} N max {w['max_internal_force_error_n']:.3f} N"
+             if w.get("rms_internal_force_error_n") is not None else "no welding records")
+    return (f"soak: weld {w['weld']}: {'completed' if w['completed'] else 'FAULT ' + str(w['fault'])} in "
+            f"{w['duration_s']:.1f} s; {w['overruns']} overruns, {w['late_wakeups']} late wake-ups "
+            f"(max gap {w['max_gap_ms'] or 0:.1f} ms); {force}; daemon RSS {w['daemon_rss_mib']:.1f} MiB, "
+            f"{w['daemon_fds']} fds; telemetry {w['records']} records / {w['cycles']} cycles")
+
+
+def _total_line(s: dict) -> str:
+    return (f"soak: {s['completed']}/{s['welds_run']} welds completed ({s['stopped_by']}), {s['overruns']} overruns, "
+            f"{s['late_wakeups']} late wake-ups, max force error {s['max_internal_force_error_n']} N, "
+            f"RSS growth after the first weld {s['rss_growth_mib_after_first']} MiB, fd growth "
+            f"{s['fd_growth_after_first']}, telemetry {s['records']} records / {s['cycles']} cycles")
