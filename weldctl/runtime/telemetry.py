@@ -20,6 +20,7 @@ import fcntl
 import io
 import os
 import select
+import signal
 import struct
 import sys
 import time
@@ -29,7 +30,7 @@ from pathlib import Path
 import msgpack
 
 from weldctl.errors import WeldctlError
-from weldctl.runtime.child import Child, FrameReader, become_background, frame
+from weldctl.runtime.child import Child, FrameReader, become_background, die_with_parent, frame
 
 FORMAT = "weldctl-telemetry"
 VERSION = 1
@@ -522,7 +523,15 @@ class TelemetryReader:
         self._fed = 0
         self._pos = 0
         self.trailing_bytes = 0
-        header = next(self._objects(), None)
+        try:
+            header = next(self._objects(), None)
+        except WeldctlError:
+            self.close()
+            raise
+        if header is None:
+            self.close()
+            what = "empty" if self._fed == 0 else f"truncated inside its header ({self._fed} bytes)"
+            raise WeldctlError(f"{self.name}: {what}: not a complete weldctl telemetry stream")
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             self.close()
             raise WeldctlError(f"{self.name}: not a weldctl telemetry stream (no {FORMAT!r} header)")
@@ -533,16 +542,31 @@ class TelemetryReader:
         self.header = header
 
     def _objects(self) -> Iterator[object]:
+        """Every msgpack object of the stream; WeldctlError naming the stream and byte where it is damaged
+        (msgpack raises several types on bytes that are not msgpack: none gets through as a traceback)."""
         while True:
-            for obj in self._unpacker:
-                self._pos = self._unpacker.tell()
-                yield obj
-            chunk = self._stream.read(READ_CHUNK)
+            try:
+                for obj in self._unpacker:
+                    self._pos = self._unpacker.tell()
+                    yield obj
+            except GeneratorExit:
+                raise
+            except Exception as exc:  # noqa: BLE001  (FormatError, StackError, ExtraData, ValueError, ...)
+                raise WeldctlError(f"{self.name}: damaged at byte {self._pos}: not msgpack past there "
+                                   f"({type(exc).__name__})") from None
+            try:
+                chunk = self._stream.read(READ_CHUNK)
+            except OSError as exc:
+                raise WeldctlError(f"{self.name}: read failed: {exc}") from None
             if not chunk:
                 self.trailing_bytes = self._fed - self._pos
                 return
             self._fed += len(chunk)
-            self._unpacker.feed(chunk)
+            try:
+                self._unpacker.feed(chunk)
+            except msgpack.BufferFull:  # a length prefix claiming more than the 100 MiB buffer: damage
+                raise WeldctlError(f"{self.name}: damaged at byte {self._pos}: an object larger than "
+                                   "the reader's buffer") from None
 
     def __iter__(self) -> Iterator[dict]:
         for obj in self._objects():
@@ -583,6 +607,16 @@ def _writer_main(argv: list[str]) -> int:
     parser.add_argument("--service", action="store_true", help="serve framed OPEN/DATA/CLOSE requests")
     parser.add_argument("--avoid-cpu", type=int, default=-1)
     args = parser.parse_args(argv)
+    if die_with_parent(signal.SIGTERM):
+        parent_pid = os.getppid()
+
+        def on_term(signum, frame):
+            # The daemon gone, its pipe ends (EOF) after the records it holds: write those, then exit. A
+            # SIGTERM from anyone else while the daemon lives ends the writer as usual.
+            if os.getppid() == parent_pid:
+                raise SystemExit(128 + signum)
+
+        signal.signal(signal.SIGTERM, on_term)
     become_background(args.avoid_cpu)
     stdin = sys.stdin.buffer.raw if hasattr(sys.stdin.buffer, "raw") else sys.stdin.buffer
     if args.service:
