@@ -1,60 +1,148 @@
-"""Saddle-seam geometry of two intersecting pipes (SPEC section 1), vectorised over the seam parameter theta."""
+"""Seam geometry of a set-on branch joint (oblique, offset or both; docs/SEAM.md), vectorised over theta."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import cumulative_simpson
 
-# Arc-length tables are built on this many intervals per turn; Simpson's rule on this grid is exact to ~1e-13 m.
+# Arc-length tables are built on this many intervals per turn, each integrated by 8-point Gauss-Legendre.
 _TABLE_INTERVALS = 4096
 _GAUSS = np.polynomial.legendre.leggauss(8)
+# Branch angles the planner takes: below 30 deg the acute side's fillet is too narrow for a torch.
+BETA_MIN_RAD = math.pi / 6
+BETA_MAX_RAD = math.pi / 2
+# Relative slack on the bounds, so that values typed from a formula (pi/2, R - r) are not refused by rounding.
+_BOUND_SLACK = 1e-12
 
 
 @dataclass(frozen=True)
 class SeamGeometry:
-    """Pipe Rb (upper, radius r_m, axis z_o) on pipe Ra (lower, radius R_m, axis x_o); all vectors in frame o."""
+    """Branch pipe Rb (radius r_m) set on main pipe Ra (radius R_m, axis x_o through the origin); vectors in o.
+
+    The branch axis runs along a = (cos beta, 0, sin beta) through (0, offset_m, 0). theta is the angle
+    around the branch pipe, from x_b = (sin beta, 0, -cos beta) towards y_b = y_o, so for beta = pi/2,
+    offset 0 (the paper's joint, axis z_o) every formula is the paper's: C(theta) = (r cos, r sin, z).
+    Each seam point is the outer intersection (z > 0, the branch's free side) of the branch pipe's generator
+    at theta with the main pipe, in closed form (docs/SEAM.md). With |offset| = R - r the seam reaches the
+    main pipe's horizontal diameter plane at tangent points, where both walls are flush: see tangent_points.
+    """
 
     r_m: float
     R_m: float
+    beta_rad: float = math.pi / 2
+    offset_m: float = 0.0
 
     def __post_init__(self):
-        if not 0 < self.r_m < self.R_m:
-            raise ValueError(f"seam needs 0 < r < R, got r = {self.r_m} m, R = {self.R_m} m")
+        r, R, beta, e = self.r_m, self.R_m, self.beta_rad, self.offset_m
+        if not (0 < r and 0 < R and r <= R * (1 + _BOUND_SLACK)):
+            raise ValueError(f"seam needs 0 < r < R, or r = R (equal pipes: tangent points), "
+                             f"got r = {r} m, R = {R} m")
+        if not BETA_MIN_RAD * (1 - _BOUND_SLACK) <= beta <= BETA_MAX_RAD * (1 + _BOUND_SLACK):
+            raise ValueError(f"seam needs a branch angle beta in [30, 90] deg, got {math.degrees(beta):.6g} deg")
+        if not abs(e) <= (R - r) + _BOUND_SLACK * R:
+            raise ValueError(f"seam needs |offset| <= R - r = {R - r:.6g} m, got offset {e} m: "
+                             "the branch would overhang the main pipe")
+
+    # ---------------------------------------------------------------- the branch pipe's frame
+    @property
+    def branch_axis(self) -> np.ndarray:
+        """a: the branch axis, unit, pointing to its free end."""
+        return np.array([math.cos(self.beta_rad), 0.0, math.sin(self.beta_rad)])
+
+    @property
+    def T_branch_o(self) -> np.ndarray:
+        """Frame b of the branch pipe in o: x_b, y_b = y_o, z_b = a; origin (0, e, 0) on its axis."""
+        cb, sb = math.cos(self.beta_rad), math.sin(self.beta_rad)
+        T = np.eye(4)
+        T[:3, :3] = [[sb, 0.0, cb], [0.0, 1.0, 0.0], [-cb, 0.0, sb]]
+        T[1, 3] = self.offset_m
+        return T
+
+    @property
+    def crown_axial_m(self) -> float:
+        """Where the branch axis meets the main pipe's outer surface, along a from (0, e, 0).
+
+        R for the orthogonal joint ("the lower pipe's top line"): the branch pipe's length counts from here.
+        """
+        R, e = self.R_m, self.offset_m
+        return math.sqrt((R - e) * (R + e)) / math.sin(self.beta_rad)
+
+    # ---------------------------------------------------------------- per point
+    def _u(self, theta):
+        """y of the seam point: e + r sin theta (its distance from the main axis' vertical plane)."""
+        return self.offset_m + self.r_m * np.sin(theta)
 
     def z(self, theta):
-        return np.sqrt(self.R_m**2 - self.r_m**2 * np.sin(theta) ** 2)
+        """z of the seam point, w = sqrt(R^2 - (e + r sin theta)^2): the outer root."""
+        theta = np.asarray(theta, dtype=float)
+        # R^2 - u^2 = (R - u)(R + u) with R -+ u = (R - r -+ e) + r (1 -+ sin theta) and 1 -+ sin theta written
+        # as squares: no cancellation near a tangent point, where u -> R.
+        half = np.pi / 4 - 0.5 * theta
+        lo = (self.R_m - self.r_m - self.offset_m) + 2 * self.r_m * np.sin(half) ** 2
+        hi = (self.R_m - self.r_m + self.offset_m) + 2 * self.r_m * np.cos(half) ** 2
+        return np.sqrt(np.maximum(lo * hi, 0.0))
+
+    def axial(self, theta):
+        """h(theta): the seam point's distance along the branch axis from (0, e, 0)."""
+        theta = np.asarray(theta, dtype=float)
+        return (self.r_m * np.cos(theta) * math.cos(self.beta_rad) + self.z(theta)) / math.sin(self.beta_rad)
 
     def point(self, theta) -> np.ndarray:
-        """C(theta), (..., 3) in o."""
+        """C(theta) = (r cos theta / sin beta + w cot beta, e + r sin theta, w), (..., 3) in o."""
         theta = np.asarray(theta, dtype=float)
-        r = self.r_m
-        return np.stack([r * np.cos(theta), r * np.sin(theta), self.z(theta)], axis=-1)
+        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        w = self.z(theta)
+        return np.stack([self.r_m * np.cos(theta) / sb + w * cb / sb, self._u(theta), w], axis=-1)
+
+    def point_scalar(self, theta: float) -> tuple[float, float, float]:
+        """point() for one plain float, without numpy's per-call overhead (the simulator asks every cycle)."""
+        r, R = self.r_m, self.R_m
+        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        e = self.offset_m
+        half = math.pi / 4 - 0.5 * theta
+        lo, hi = (R - r - e) + 2 * r * math.sin(half) ** 2, (R - r + e) + 2 * r * math.cos(half) ** 2
+        w = math.sqrt(max(lo * hi, 0.0))
+        return (r * math.cos(theta) / sb + w * cb / sb, e + r * math.sin(theta), w)
 
     def derivative(self, theta) -> np.ndarray:
-        """C'(theta) = dC/dtheta, (..., 3) in m/rad."""
+        """C'(theta) = dC/dtheta, (..., 3) in m/rad; infinite-slope-free except at tangent points (w = 0)."""
         theta = np.asarray(theta, dtype=float)
         r = self.r_m
+        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
         s, c = np.sin(theta), np.cos(theta)
-        return np.stack([-r * s, r * c, -(r**2) * s * c / self.z(theta)], axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dw = -self._u(theta) * r * c / self.z(theta)
+        return np.stack([-r * s / sb + dw * cb / sb, r * c, dw], axis=-1)
 
     def speed(self, theta):
         """|C'(theta)|: metres of seam per radian of theta."""
         return np.linalg.norm(self.derivative(theta), axis=-1)
 
     def normal_upper(self, theta) -> np.ndarray:
-        """n_b: outward normal of the upper pipe (Rb) at C."""
+        """n_b: outward normal of the branch pipe (Rb) at C, cos theta x_b + sin theta y_b."""
         theta = np.asarray(theta, dtype=float)
-        return np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=-1)
+        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        c = np.cos(theta)
+        return np.stack([c * sb, np.sin(theta), -c * cb], axis=-1)
 
     def normal_lower(self, theta) -> np.ndarray:
-        """n_a: outward normal of the lower pipe (Ra) at C."""
+        """n_a: outward normal of the main pipe (Ra) at C, (0, y, z)/R."""
         theta = np.asarray(theta, dtype=float)
-        return np.stack([np.zeros_like(theta), self.r_m * np.sin(theta), self.z(theta)], axis=-1) / self.R_m
+        return np.stack([np.zeros_like(theta), self._u(theta), self.z(theta)], axis=-1) / self.R_m
+
+    def dihedral(self, theta):
+        """The angle between the two pipe walls across the fillet (rad): pi - angle(n_a, n_b).
+
+        pi/2 at the orthogonal joint's crown, near beta on a lateral's acute side and pi - beta on its obtuse
+        side, and pi (walls flush, no fillet) at a tangent point.
+        """
+        d = np.einsum("...i,...i->...", self.normal_lower(theta), self.normal_upper(theta))
+        return np.pi - np.arccos(np.clip(d, -1.0, 1.0))
 
     def bisector(self, theta) -> np.ndarray:
-        """b: the fillet bisector, unit."""
+        """b: the fillet bisector, unit (n_a + n_b is never 0: the outward normals are never opposite)."""
         b = self.normal_lower(theta) + self.normal_upper(theta)
         return b / np.linalg.norm(b, axis=-1, keepdims=True)
 
@@ -72,11 +160,34 @@ class SeamGeometry:
         t = self.tangent(theta)
         b = self.bisector(theta)
         s = np.cross(b, t)
-        # b is not exactly orthogonal to t in general (b lies in the normals' plane, t is orthogonal to both
-        # normals, so it is), but normalise s anyway so F is orthonormal to rounding.
+        # b lies in the normals' plane and t is orthogonal to both normals, so s is unit to rounding; normalise
+        # anyway so F is orthonormal to rounding.
         s /= np.linalg.norm(s, axis=-1, keepdims=True)
         return np.stack([t, s, b], axis=-1)
 
+    # ---------------------------------------------------------------- tangent points
+    @property
+    def tangent_margin_m(self) -> float:
+        """R - r - |e|: how far the seam stays from the main pipe's horizontal diameter plane (0: it touches)."""
+        return self.R_m - self.r_m - abs(self.offset_m)
+
+    def tangent_points(self) -> np.ndarray:
+        """theta of the points where the walls are tangent (empty unless |e| = R - r).
+
+        There w = 0: the seam point lies on the main pipe's horizontal diameter plane, n_a = n_b = (0, +-1, 0),
+        the dihedral angle is pi (no fillet to weld), and the intersection of the two cylinders crosses itself:
+        the outer root's curve has a corner (dw/dtheta jumps from -sqrt(R r) to +sqrt(R r)), so the tangent
+        and the weld frame F are undefined there. The flat-position planner refuses such joints.
+        """
+        if self.tangent_margin_m > _BOUND_SLACK * self.R_m * 1e3:
+            return np.zeros(0)
+        if self.offset_m > 0:
+            return np.array([math.pi / 2])
+        if self.offset_m < 0:
+            return np.array([-math.pi / 2])
+        return np.array([-math.pi / 2, math.pi / 2])
+
+    # ---------------------------------------------------------------- arc length
     def arc_length(self, theta_end, theta_start: float = 0.0):
         """Seam length from theta_start to theta_end (rad), vectorised over theta_end."""
         th, s = self._table(theta_start)
@@ -112,6 +223,17 @@ class SeamGeometry:
         cache = self.__dict__.setdefault("_tables", {})
         if key not in cache:
             th = np.linspace(0.0, 2 * np.pi, _TABLE_INTERVALS + 1)
-            s = cumulative_simpson(self.speed(th + theta_start), x=th, initial=0.0)
-            cache[key] = (th, s)
+            # Gauss-Legendre on every interval rather than Simpson's rule: near a tangent point the speed
+            # changes within a few intervals, and Simpson's error there reaches 1e-11 m.
+            nodes, weights = _GAUSS
+            half = 0.5 * (th[1] - th[0])
+            mid = th[:-1] + half + theta_start
+            pieces = half * (self.speed(mid[:, None] + half * nodes) @ weights)
+            cache[key] = (th, np.concatenate([[0.0], np.cumsum(pieces)]))
         return cache[key]
+
+
+def seam_of(workpiece) -> SeamGeometry:
+    """The seam of a config.Workpiece (its radii, branch angle and offset)."""
+    return SeamGeometry(workpiece.upper_radius_m, workpiece.lower_radius_m,
+                        workpiece.branch_angle_rad, workpiece.branch_offset_m)
