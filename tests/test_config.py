@@ -57,6 +57,17 @@ BROKEN = [
     ("[workpiece]\n", "[workpiece]\ncolour = \"red\"\n", "workpiece.colour is not a known key"),
     ("lower_radius_m = 0.051", "lower_radius_m = 0.04", "workpiece.upper_radius_m = 0.0445 must be below"),
     ("wall_m = 0.003", "wall_m = 0.3", "workpiece.wall_m = 0.3 must be at most 0.1"),
+    ("density_kg_m3 = 1000.0", "density_kg_m3 = 1000.0\nbranch_offset_m = 0.01",
+     "workpiece.branch_offset_m = 0.01 must satisfy |e| <= R - r = 0.0065 m"),
+    ("density_kg_m3 = 1000.0", "density_kg_m3 = 1000.0\nbranch_offset_m = -0.0066",
+     "workpiece.branch_offset_m = -0.0066 must satisfy |e| <= R - r = 0.0065 m"),
+    ("density_kg_m3 = 1000.0", "density_kg_m3 = 1000.0\nbranch_angle_rad = 0.5",
+     "workpiece.branch_angle_rad = 0.5 must be at least 0.5235"),
+    ("density_kg_m3 = 1000.0", "density_kg_m3 = 1000.0\nbranch_angle_rad = 1.6",
+     "workpiece.branch_angle_rad = 1.6 must be at most 1.5707"),
+    ("density_kg_m3 = 1000.0", "density_kg_m3 = 1000.0\nbranch_angle_rad = 0.7853981633974483",
+     "workpiece.lower_length_m = 0.12 must be above 2 max|x| of the seam = 0.227"),
+    ("lower_radius_m = 0.051", "lower_radius_m = 0.04", "or equal to it (r <= R"),
     ("density_kg_m3 = 1000.0", "density_kg_m3 = nan", "workpiece.density_kg_m3 = nan must be finite"),
     ("sigma = 0.01", "sigma = 0.4", "control.outer.sigma = 0.4 must be below 0.245 (stability bound"),
     ("B = [90.0, 90.0, 90.0, 0.0, 0.0, 0.0]", "B = [90.0, 0.0, 90.0, 0.0, 0.0, 0.0]",
@@ -100,6 +111,17 @@ def test_broken_config_names_file_key_value_and_bound(tmp_path, old, new, fragme
     message = str(info.value)
     assert message.startswith(str(path)), message
     assert fragment in message, message
+
+
+def test_branch_keys_default_to_the_orthogonal_joint_and_take_their_bounds(tmp_path):
+    cell = load_cell()
+    assert cell.workpiece.branch_angle_rad == math.pi / 2 and cell.workpiece.branch_offset_m == 0.0
+    # e = R - r (tangent points) and r = R exist as joints: the planner, not the config, refuses to weld them.
+    edge = load_cell(write_variant(tmp_path, "density_kg_m3 = 1000.0",
+                                   "density_kg_m3 = 1000.0\nbranch_offset_m = 0.0065\nbranch_angle_rad = 1.5"))
+    assert edge.workpiece.branch_offset_m == 0.0065
+    equal = load_cell(write_variant(tmp_path, "upper_radius_m = 0.0445", "upper_radius_m = 0.051"))
+    assert equal.workpiece.upper_radius_m == equal.workpiece.lower_radius_m
 
 
 def test_missing_section_is_named(tmp_path):

@@ -130,22 +130,40 @@ class Bus:
 
 @dataclass(frozen=True, kw_only=True)
 class Workpiece:
-    lower_radius_m: float = num(0.005, 1.0, unit="m", help="R, pipe Ra, axis x_o")
-    upper_radius_m: float = num(0.005, 1.0, unit="m", help="r, pipe Rb, axis z_o")
+    lower_radius_m: float = num(0.005, 1.0, unit="m", help="R, pipe Ra (the main pipe), axis x_o")
+    upper_radius_m: float = num(0.005, 1.0, unit="m", help="r, pipe Rb (the branch), r <= R")
     lower_length_m: float = num(0.01, 3.0, unit="m")
-    upper_length_m: float = num(0.01, 3.0, unit="m", help="from the lower pipe's top line to the free end")
+    upper_length_m: float = num(0.01, 3.0, unit="m",
+                                help="along the branch axis, from where it meets the main pipe to the free end")
     wall_m: float = num(0.0005, 0.1, unit="m")
     density_kg_m3: float = num(10.0, 20000.0, unit="kg/m^3")
+    # docs/SEAM.md: the branch axis runs along (cos beta, 0, sin beta) through (0, e, 0) in o.
+    branch_angle_rad: float = num(PI / 6, PI / 2, default=PI / 2, unit="rad",
+                                  help="beta, between the main and the branch axis (pi/2: orthogonal)")
+    branch_offset_m: float = num(-1.0, 1.0, default=0.0, unit="m",
+                                 help="e, the branch axis' offset from the main axis along y_o, |e| <= R - r")
 
     def check(self, ctx: Context, path: str) -> None:
-        if not self.upper_radius_m < self.lower_radius_m:
-            ctx.fail(f"{path}.upper_radius_m", f"= {self.upper_radius_m} must be below lower_radius_m = "
-                     f"{self.lower_radius_m} m (r < R: the upper pipe sits on the lower one)")
+        R, r, e = self.lower_radius_m, self.upper_radius_m, self.branch_offset_m
+        if not r <= R:
+            ctx.fail(f"{path}.upper_radius_m", f"= {r} must be below lower_radius_m = {R} m, or equal to it "
+                     "(r <= R: the branch pipe sits on the main one)")
+        # The same slack as the seam's own check, so that e typed as R - r is taken.
+        if not abs(e) <= (R - r) + 1e-12 * R:
+            ctx.fail(f"{path}.branch_offset_m", f"= {e} must satisfy |e| <= R - r = {R - r:.6g} m (lower_radius_m "
+                     f"{R} m, upper_radius_m {r} m: a larger offset leaves the branch overhanging the main pipe)")
         if not self.wall_m < self.upper_radius_m:
             ctx.fail(f"{path}.wall_m", f"= {self.wall_m} must be below upper_radius_m = {self.upper_radius_m} m")
         if not self.lower_length_m > 2 * self.upper_radius_m:
             ctx.fail(f"{path}.lower_length_m", f"= {self.lower_length_m} must be above 2 * upper_radius_m = "
                      f"{2 * self.upper_radius_m} m (the upper pipe must sit on it)")
+        from weldctl.seam import seam_of
+
+        x_m = np.abs(seam_of(self).point(np.linspace(0.0, 2 * PI, 3601))[:, 0]).max()
+        if not self.lower_length_m > 2 * x_m:
+            ctx.fail(f"{path}.lower_length_m", f"= {self.lower_length_m} must be above 2 max|x| of the seam = "
+                     f"{2 * x_m:.6g} m (branch_angle_rad = {self.branch_angle_rad}: the main pipe is centred on "
+                     "the origin of o and the whole seam must lie on it)")
 
 
 @dataclass(frozen=True, kw_only=True)

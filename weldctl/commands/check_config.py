@@ -1,5 +1,7 @@
 """`weldctl check-config [FILE]`: validate a cell file, print a short summary (exit 0) or the error (exit 2)."""
 
+import math
+
 from weldctl.config import bus_load_fraction, load_cell
 from weldctl.paths import DEFAULT_CELL
 
@@ -24,7 +26,9 @@ def run(args) -> int:
     for s in cell.sensors:
         print(f"  sensor {s.name} on {s.robot}: {s.address}:{s.port} at {s.rate_hz:g} Hz")
     w = cell.workpiece
-    print(f"  pipes R = {w.lower_radius_m} m, r = {w.upper_radius_m} m; seam {cell.seam.position_mode}, "
+    print(f"  pipes R = {w.lower_radius_m} m, r = {w.upper_radius_m} m, branch at "
+          f"{math.degrees(w.branch_angle_rad):g} deg, offset {w.branch_offset_m * 1000:g} mm; "
+          f"seam {cell.seam.position_mode}, "
           f"{cell.seam.travel_speed_m_s * 1000:g} mm/s")
     c = cell.control
     print(f"  control {c.mode}: outer sigma {c.outer.sigma} (bound {c.outer.sigma_bound(c.lambda_s):.3g}), "
