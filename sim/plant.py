@@ -1,11 +1,11 @@
 """Deterministic 3D plant of the welding cell: servoed robots, compliant wrists, pipes in contact, F/T sensors.
 
-Bodies and frames (all SI). Each pipe is a rigid thick-walled tube with its own body frame; at the nominal
-relative pose both pipe frames coincide with the object frame o (= m, the lower pipe's frame): the lower
-pipe Ra lies along x with its centre at the origin, the upper pipe Rb along z from z = R (the lower pipe's top
-line) to z = R + upper_length_m. Mass, centre of mass and inertia come from weldctl.workpiece.pipe_bodies
-(the saddle-cut end of Rb is ignored for mass). With the paper's numbers the lower pipe weighs 0.1120 kg, the
-upper 0.0648 kg, the workpiece 0.1768 kg.
+Bodies and frames (all SI). Each pipe is a rigid thick-walled tube with its own body frame; at the nominal relative
+pose both pipe frames coincide with the object frame o (= m, the lower pipe's frame): the lower pipe Ra lies along
+x with its centre at the origin, the upper pipe Rb along its branch axis (z for the orthogonal joint, from z = R,
+the lower pipe's top line, to z = R + upper_length_m; docs/SEAM.md). Mass, centre of mass and inertia come from
+weldctl.workpiece.pipe_bodies (the saddle-cut end of Rb is ignored for mass). With the paper's numbers the lower
+pipe weighs 0.1120 kg, the upper 0.0648 kg, the workpiece 0.1768 kg.
 
 Forces on the pipes:
 - wrists: robot i's TCP holds pipe i through a 6-DOF spring-damper (gripper + sensor compliance), diagonal in
@@ -13,13 +13,14 @@ Forces on the pipes:
   (T_pipe * robot.T_tcp_obj) coinciding with the robot's actual TCP, T_base_true * fk_tcp(q_fb). Rotation
   error = log3(R_tcp^T R_grasp). The robots themselves are rigid position
   servos: the wrench does not deflect them.
-- seam contact: a 6-DOF spring-damper between the upper pipe's frame origin and the lower pipe's frame,
-  expressed in the upper pipe's frame b: normal (z_b) and sticking lateral (x_b, y_b) stiffness, rotational
-  stiffness on log3(R_a^T R_b), damping `contact_damping_n_s_m` on translation and contact_damping * r^2 on
-  rotation (the damping of a ring of radius r). Compression-only: when the gap along z_b opens, or the normal
-  force would pull, every contact force vanishes. The lateral and rotational rest pose is the nominal
-  relative pose because the saddle cut centres the upper pipe on the lower one. Both reaction wrenches act at
-  the upper frame's origin, so the pair exerts no net force or moment.
+- seam contact: a 6-DOF spring-damper between the upper pipe's frame origin and the lower pipe's frame, expressed
+  in the upper pipe's frame b: normal (z_b) and sticking lateral (x_b, y_b) stiffness, rotational stiffness on
+  log3(R_a^T R_b), damping `contact_damping_n_s_m` on translation and contact_damping * r^2 on rotation (the
+  damping of a ring of radius r). For an oblique or offset branch the contact keeps this frame (normal along z_m,
+  as control.h_int_des presses), not the branch axis. Compression-only: when the gap along z_b opens, or the normal
+  force would pull, every contact force vanishes. The lateral and rotational rest pose is the nominal relative pose
+  because the saddle cut centres the upper pipe on the lower one. Both reaction wrenches act at the upper frame's
+  origin, so the pair exerts no net force or moment.
 - gravity on both pipes, and an external disturbance wrench (world frame) acting on the lower pipe at the
   object frame origin (the lower pipe's frame origin), given as `disturbance(t_s) -> (6,)`.
 
@@ -64,7 +65,7 @@ import numpy as np
 import pinocchio as pin
 
 from weldctl.config import Cell, Robot, transform
-from weldctl.seam import SeamGeometry
+from weldctl.seam import seam_of
 from weldctl.workpiece import pipe_bodies, workpiece_body
 
 from . import plant_kernels as kern
@@ -274,7 +275,7 @@ class CellPlant:
         self._sc[kern.SC_DCT], self._sc[kern.SC_DCR] = self._dc_t, self._dc_r
         self._m_grip = float(pc.gripper_mass_kg)
         self._c_grip_f = np.array(pc.gripper_com_m, dtype=float)
-        self._seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
+        self._seam = seam_of(cell.workpiece)
         self._m_g = self._m[:, None] * self.gravity_mps2
         self._g_grip = np.tile(self._m_grip * self.gravity_mps2, (2, 1))
 
@@ -445,9 +446,7 @@ class CellPlant:
             self.T_pipe_world(0)
         T = self._T_pipe[0]
         if isinstance(theta, float):  # the per-cycle query: SeamGeometry.point's formula on plain floats
-            g = self._seam
-            s = math.sin(theta)
-            pt = np.array((g.r_m * math.cos(theta), g.r_m * s, math.sqrt(g.R_m * g.R_m - g.r_m * g.r_m * s * s)))
+            pt = np.array(self._seam.point_scalar(theta))
         else:
             pt = self._seam.point(theta)
         return T[:3, :3] @ pt + T[:3, 3]

@@ -46,3 +46,26 @@ def test_a_scenario_that_changes_the_cell_is_named_key_by_key(tmp_path):
     p.write_text('name = "gains"\n[cell.control.inner]\nsigma = 0.05\n[cell.control]\nengage_ramp_s = 2.0\n')
     s = load_scenario(str(p))
     assert cell_overrides(load_cell(DEFAULT_CELL), s.cell) == ["control.engage_ramp_s", "control.inner.sigma"]
+
+
+@pytest.mark.parametrize("name, beta_deg, offset_m", [("lateral45", 45.0, 0.0), ("eccentric", 90.0, 0.003)])
+def test_branch_joint_scenarios_override_the_workpiece_and_robot_2s_grasp_only(name, beta_deg, offset_m):
+    from weldctl.commands.demo import cell_overrides
+    from weldctl.config import load_cell
+    from weldctl.paths import DEFAULT_CELL
+
+    s = load_scenario(name)
+    w = s.cell.workpiece
+    assert np.degrees(w.branch_angle_rad) == pytest.approx(beta_deg, abs=1e-12) and w.branch_offset_m == offset_m
+    from dataclasses import replace
+
+    file_cell = load_cell(DEFAULT_CELL)
+    changed = cell_overrides(file_cell, s.cell)
+    assert all(k.startswith(("workpiece.", "layout.clearance_margin_m")) or k == "robots" for k in changed), changed
+    r2 = s.cell.robots[1]
+    assert s.cell.robots[0] == file_cell.robots[0] and s.cell.robots[2] == file_cell.robots[2]
+    assert r2 == replace(file_cell.robots[1], grasp_xyz_m=r2.grasp_xyz_m, grasp_rpy_rad=r2.grasp_rpy_rad)
+    assert r2.grasp_xyz_m != file_cell.robots[1].grasp_xyz_m
+    # The disturbance and robot 2's base error are the paper scenario's.
+    paper = load_scenario("paper")
+    assert s.spec.disturbance == paper.spec.disturbance and s.base_error == paper.base_error

@@ -17,6 +17,13 @@ BETA_MAX_RAD = math.pi / 2
 _BOUND_SLACK = 1e-12
 
 
+def _cos_sin(beta_rad: float) -> tuple[float, float]:
+    """cos and sin of the branch angle, exactly (0, 1) at pi/2: the orthogonal joint keeps the paper's numbers."""
+    if beta_rad == math.pi / 2:
+        return 0.0, 1.0
+    return math.cos(beta_rad), math.sin(beta_rad)
+
+
 @dataclass(frozen=True)
 class SeamGeometry:
     """Branch pipe Rb (radius r_m) set on main pipe Ra (radius R_m, axis x_o through the origin); vectors in o.
@@ -49,12 +56,13 @@ class SeamGeometry:
     @property
     def branch_axis(self) -> np.ndarray:
         """a: the branch axis, unit, pointing to its free end."""
-        return np.array([math.cos(self.beta_rad), 0.0, math.sin(self.beta_rad)])
+        cb, sb = _cos_sin(self.beta_rad)
+        return np.array([cb, 0.0, sb])
 
     @property
     def T_branch_o(self) -> np.ndarray:
         """Frame b of the branch pipe in o: x_b, y_b = y_o, z_b = a; origin (0, e, 0) on its axis."""
-        cb, sb = math.cos(self.beta_rad), math.sin(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
         T = np.eye(4)
         T[:3, :3] = [[sb, 0.0, cb], [0.0, 1.0, 0.0], [-cb, 0.0, sb]]
         T[1, 3] = self.offset_m
@@ -67,7 +75,7 @@ class SeamGeometry:
         R for the orthogonal joint ("the lower pipe's top line"): the branch pipe's length counts from here.
         """
         R, e = self.R_m, self.offset_m
-        return math.sqrt((R - e) * (R + e)) / math.sin(self.beta_rad)
+        return math.sqrt((R - e) * (R + e)) / _cos_sin(self.beta_rad)[1]
 
     # ---------------------------------------------------------------- per point
     def _u(self, theta):
@@ -87,19 +95,20 @@ class SeamGeometry:
     def axial(self, theta):
         """h(theta): the seam point's distance along the branch axis from (0, e, 0)."""
         theta = np.asarray(theta, dtype=float)
-        return (self.r_m * np.cos(theta) * math.cos(self.beta_rad) + self.z(theta)) / math.sin(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
+        return (self.r_m * np.cos(theta) * cb + self.z(theta)) / sb
 
     def point(self, theta) -> np.ndarray:
         """C(theta) = (r cos theta / sin beta + w cot beta, e + r sin theta, w), (..., 3) in o."""
         theta = np.asarray(theta, dtype=float)
-        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
         w = self.z(theta)
         return np.stack([self.r_m * np.cos(theta) / sb + w * cb / sb, self._u(theta), w], axis=-1)
 
     def point_scalar(self, theta: float) -> tuple[float, float, float]:
         """point() for one plain float, without numpy's per-call overhead (the simulator asks every cycle)."""
         r, R = self.r_m, self.R_m
-        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
         e = self.offset_m
         half = math.pi / 4 - 0.5 * theta
         lo, hi = (R - r - e) + 2 * r * math.sin(half) ** 2, (R - r + e) + 2 * r * math.cos(half) ** 2
@@ -110,7 +119,7 @@ class SeamGeometry:
         """C'(theta) = dC/dtheta, (..., 3) in m/rad; infinite-slope-free except at tangent points (w = 0)."""
         theta = np.asarray(theta, dtype=float)
         r = self.r_m
-        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
         s, c = np.sin(theta), np.cos(theta)
         with np.errstate(divide="ignore", invalid="ignore"):
             dw = -self._u(theta) * r * c / self.z(theta)
@@ -123,7 +132,7 @@ class SeamGeometry:
     def normal_upper(self, theta) -> np.ndarray:
         """n_b: outward normal of the branch pipe (Rb) at C, cos theta x_b + sin theta y_b."""
         theta = np.asarray(theta, dtype=float)
-        sb, cb = math.sin(self.beta_rad), math.cos(self.beta_rad)
+        cb, sb = _cos_sin(self.beta_rad)
         c = np.cos(theta)
         return np.stack([c * sb, np.sin(theta), -c * cb], axis=-1)
 

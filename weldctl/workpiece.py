@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from weldctl.config import Workpiece
+from weldctl.seam import seam_of
 
 
 def tube_inertia(mass_kg: float, r_out_m: float, r_in_m: float, length_m: float) -> np.ndarray:
@@ -27,18 +28,22 @@ class PipeBody:
 
 
 def pipe_bodies(w: Workpiece) -> tuple[PipeBody, PipeBody]:
-    """Lower pipe Ra along x_m centred at the origin; upper pipe Rb along z_m from z = R to z = R + length.
+    """Lower pipe Ra along x_m centred at the origin; upper pipe Rb along its branch axis (docs/SEAM.md).
 
-    The upper pipe's saddle-cut end is ignored for its mass: a few percent of a 0.08 m tube.
+    The branch runs from where its axis meets the main pipe (z = R for the orthogonal joint) to upper_length_m
+    further along the axis; its saddle-cut end is ignored for its mass: a few percent of a 0.08 m tube.
     """
     R, r, t = w.lower_radius_m, w.upper_radius_m, w.wall_m
     m_a = w.density_kg_m3 * np.pi * (R**2 - (R - t) ** 2) * w.lower_length_m
     m_b = w.density_kg_m3 * np.pi * (r**2 - (r - t) ** 2) * w.upper_length_m
     Ry = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
     I_a = Ry @ tube_inertia(m_a, R, R - t, w.lower_length_m) @ Ry.T
-    I_b = tube_inertia(m_b, r, r - t, w.upper_length_m)
+    seam = seam_of(w)
+    T_b = seam.T_branch_o
+    I_b = T_b[:3, :3] @ tube_inertia(m_b, r, r - t, w.upper_length_m) @ T_b[:3, :3].T
     lower = PipeBody(m_a, np.zeros(3), I_a)
-    upper = PipeBody(m_b, np.array([0.0, 0.0, R + 0.5 * w.upper_length_m]), I_b)
+    com_b = T_b[:3, :3] @ np.array([0.0, 0.0, seam.crown_axial_m + 0.5 * w.upper_length_m]) + T_b[:3, 3]
+    upper = PipeBody(m_b, com_b, I_b)
     return lower, upper
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from weldctl.config import load_cell, rpy_matrix
 from weldctl.kinematics import RobotModel
-from weldctl.seam import SeamGeometry
+from weldctl.seam import seam_of
 
 
 def _load_plant_module(path: str | None):
@@ -87,7 +87,7 @@ def bench_plant(steps: int = 2000, force_n: float = 15.0, plant_file: str | None
     cell = load_cell()
     models = [RobotModel(cell.urdf_path(r), r.flange_frame, r.T_tcp_flange, r.joints.pos_min_rad,
                          r.joints.pos_max_rad) for r in cell.robots]
-    seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
+    seam = seam_of(cell.workpiece)
     T_obj = np.eye(4)
     T_obj[:3, :3] = rpy_matrix((0.0, 0.0, cell.seam.weld_yaw_rad)) @ seam.frame(0.0).T
     T_obj[:3, 3] = cell.layout.object_xyz_m

@@ -80,7 +80,7 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
     daemon's theta at that instant; the feedback delay makes the along-seam position lag by a few cycles)."""
     import numpy as np
 
-    from weldctl.seam import SeamGeometry
+    from weldctl.seam import seam_of
 
     data = np.load(path)
     rows = data["rows"]
@@ -92,7 +92,7 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
                 "max_internal_force_n": None, "rms_torch_error_m": None, "max_torch_error_m": None}
     err = rows[:, 3] - goal_n
     th = np.interp(rows[:, 0], t, theta)
-    seam = SeamGeometry(cell.workpiece.upper_radius_m, cell.workpiece.lower_radius_m)
+    seam = seam_of(cell.workpiece)
     offsets = np.linspace(-0.05, 0.05, 201)
     T = rows[:, 10:22].reshape(-1, 3, 4)
     p_obj = seam.point((th[:, None] + offsets[None]).reshape(-1)).reshape(len(rows), len(offsets), 3)

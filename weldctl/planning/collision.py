@@ -10,6 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from weldctl.config import Cell
+from weldctl.seam import seam_of
 
 # Gripper and torch bodies (m). The jaws that close round each pipe are left out: they touch their own pipe by
 # design. The torch's collision body stops short of the wire tip, which sits in the fillet by design; the
@@ -87,9 +88,14 @@ class CellCollision:
         T_obj_j6 = flange_in_j6[0].homogeneous @ np.linalg.inv(T_flange_obj[0])
         T_lower = np.eye(4)
         T_lower[:3, :3] = pin.utils.rotate("y", np.pi / 2)
-        T_upper = along_z(w.lower_radius_m, w.lower_radius_m + w.upper_length_m)
+        # The branch along its own axis, from the seam's lowest point on that axis (what lies between there and
+        # the wall is inside the main pipe: solid to the torch either way) to its free end (docs/SEAM.md).
+        seam = seam_of(w)
+        h0 = float(seam.axial(np.linspace(0.0, 2 * np.pi, 721)).min())
+        T_upper = seam.T_branch_o @ along_z(h0, seam.crown_axial_m + w.upper_length_m)
         add("pipe/lower", "pipe", j6[0], T_obj_j6 @ T_lower, coal.Cylinder(w.lower_radius_m, w.lower_length_m))
-        add("pipe/upper", "pipe", j6[0], T_obj_j6 @ T_upper, coal.Cylinder(w.upper_radius_m, w.upper_length_m))
+        add("pipe/upper", "pipe", j6[0], T_obj_j6 @ T_upper,
+            coal.Cylinder(w.upper_radius_m, seam.crown_axial_m + w.upper_length_m - h0))
         own = {(f"{cell.robots[0].name}/gripper", "pipe/lower"), (f"{cell.robots[1].name}/gripper", "pipe/upper")}
         names = [o.name for o in geom.geometryObjects]
         self.pairs: list[tuple[str, str]] = []

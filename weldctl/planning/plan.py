@@ -75,8 +75,9 @@ class Planner:
 
     def __init__(self, cell: Cell):
         self.cell = cell
-        self.kin = CellKinematics(cell)
         self.traj = ObjectTrajectory(cell)
+        check_joint(cell, self.traj.geometry)
+        self.kin = CellKinematics(cell)
         self.collision = CellCollision(cell, self.kin.T_flange_obj)
         self.layout_problem = LayoutProblem(cell, self.kin, self.traj, self.collision)
 
@@ -152,6 +153,7 @@ class Planner:
         T_workpiece_world = T_o_world @ path.T_m_o
         metrics = plan_metrics(self.kin, T_flange_world, T_workpiece_world, geo, theta, cell.seam.position_mode)
         ind = layout.indices if layout else None
+        d = geo.dihedral(theta)
         summary = {
             "initial_position_m": [float(x) for x in x_obj],
             "objective": layout.objective if layout else None,
@@ -165,6 +167,9 @@ class Planner:
             "min_clearance_pair": list(clear.pair),
             "travel_speed_m_s": v,
             "seam_length_m": length_m,
+            "branch_angle_rad": cell.workpiece.branch_angle_rad,
+            "branch_offset_m": cell.workpiece.branch_offset_m,
+            "dihedral_deg_range": [float(np.degrees(d.min())), float(np.degrees(d.max()))],
             "approach_duration_s": (len(approach) - 1) * period,
             "layout_evaluations": layout.evaluations if layout else 0,
             "notes": notes,
@@ -201,6 +206,36 @@ class Planner:
             if scaled > worst:
                 worst, why = scaled, f"{names[j]} would reach {d[j]:.3g} {unit}, limit {lim[j]:.3g}"
         return worst, why
+
+
+# Robot 2's TCP must lie on the branch axis within this (it holds the branch there, as robot 1 holds the main pipe
+# on its axis); a grasp typed for another joint is the usual way to miss it.
+GRASP_AXIS_TOLERANCE_M = 1e-3
+
+
+def check_joint(cell: Cell, geo) -> None:
+    """Refuse a joint the flat-position planner cannot weld, or a branch robot 2 does not hold (docs/SEAM.md)."""
+    w = cell.workpiece
+    tangent = geo.tangent_points()
+    if tangent.size:
+        where = ", ".join(f"{np.degrees(t):.0f}" for t in tangent)
+        raise PlanningError(
+            f"{cell.source}: workpiece.branch_offset_m = {w.branch_offset_m} is at its bound |e| = R - r = "
+            f"{w.lower_radius_m - w.upper_radius_m:.6g} m: at theta = {where} deg the pipe walls are tangent "
+            "(dihedral 180 deg, no fillet) and the seam has a corner, so no weld frame and no flat position "
+            "exist there; keep |e| below R - r")
+    grasp = cell.robots[1].T_tcp_obj[:3, 3] - geo.T_branch_o[:3, 3]
+    a = geo.branch_axis
+    along = float(grasp @ a)
+    off_axis = float(np.linalg.norm(grasp - along * a))
+    end = geo.crown_axial_m + w.upper_length_m
+    if off_axis > GRASP_AXIS_TOLERANCE_M or not geo.crown_axial_m <= along <= end + GRASP_AXIS_TOLERANCE_M:
+        on_axis = geo.T_branch_o[:3, 3] + min(max(along, geo.crown_axial_m), end) * a
+        raise PlanningError(
+            f"{cell.source}: robots[1].grasp_xyz_m = {list(cell.robots[1].grasp_xyz_m)} is {off_axis * 1000:.1f} mm "
+            f"off the branch axis, {along:.4f} m along it (the branch runs from {geo.crown_axial_m:.4f} to "
+            f"{end:.4f} m): robot 2 holds the branch on its axis, e.g. at {[round(float(x), 6) for x in on_axis]} "
+            f"for branch_angle_rad = {w.branch_angle_rad}, branch_offset_m = {w.branch_offset_m}")
 
 
 def plan_metrics(kin: CellKinematics, T_flange_world: np.ndarray, T_workpiece_world: np.ndarray, geo,

@@ -77,11 +77,13 @@ def _draw_cell(ax, plan: Plan, planner: Planner, k: int) -> None:
         ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], "-o", color=colours[i], ms=3, label=r.name)
     T = plan.T_workpiece_world[k]
     w = planner.cell.workpiece
-    for ax_idx, (z0, z1), radius in ((0, (-w.lower_length_m / 2, w.lower_length_m / 2), w.lower_radius_m),
-                                     (2, (w.lower_radius_m, w.lower_radius_m + w.upper_length_m), w.upper_radius_m)):
-        e = np.zeros(3)
-        e[ax_idx] = 1
-        a_w, b_w = T[:3, :3] @ (e * z0) + T[:3, 3], T[:3, :3] @ (e * z1) + T[:3, 3]
+    geo = planner.traj.geometry
+    h0, foot = geo.crown_axial_m, np.array([0.0, w.branch_offset_m, 0.0])
+    for (p0, p1), radius in (((np.array([-w.lower_length_m / 2, 0, 0]), np.array([w.lower_length_m / 2, 0, 0])),
+                              w.lower_radius_m),
+                             ((foot + h0 * geo.branch_axis, foot + (h0 + w.upper_length_m) * geo.branch_axis),
+                              w.upper_radius_m)):
+        a_w, b_w = T[:3, :3] @ p0 + T[:3, 3], T[:3, :3] @ p1 + T[:3, 3]
         ax.plot(*np.stack([a_w, b_w]).T, color="grey", lw=radius * 200)
     seam = planner.traj.geometry.point(np.linspace(0, 2 * np.pi, 90))
     seam_w = seam @ T[:3, :3].T + T[:3, 3]

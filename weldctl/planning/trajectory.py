@@ -9,7 +9,7 @@ from ruckig import InputParameter, OutputParameter, Result, Ruckig
 
 from weldctl.config import Cell
 from weldctl.errors import PlanningError
-from weldctl.seam import SeamGeometry
+from weldctl.seam import seam_of
 
 
 def rot_z(angle_rad: float) -> np.ndarray:
@@ -78,7 +78,7 @@ class ObjectTrajectory:
 
     def __init__(self, cell: Cell):
         w, s = cell.workpiece, cell.seam
-        self.geometry = SeamGeometry(r_m=w.upper_radius_m, R_m=w.lower_radius_m)
+        self.geometry = seam_of(w)
         self.F_d = rot_z(s.weld_yaw_rad)
         self.mode = s.position_mode
         self.theta_start_rad = s.theta_start_rad
