@@ -49,7 +49,7 @@ def test_a_scenario_that_changes_the_cell_is_named_key_by_key(tmp_path):
 
 
 @pytest.mark.parametrize("name, beta_deg, offset_m", [("lateral45", 45.0, 0.0), ("eccentric", 90.0, 0.003)])
-def test_branch_joint_scenarios_override_the_workpiece_and_robot_2s_grasp_only(name, beta_deg, offset_m):
+def test_branch_joint_scenarios_override_the_workpiece_and_the_grasps_only(name, beta_deg, offset_m):
     from weldctl.commands.demo import cell_overrides
     from weldctl.config import load_cell
     from weldctl.paths import DEFAULT_CELL
@@ -62,10 +62,11 @@ def test_branch_joint_scenarios_override_the_workpiece_and_robot_2s_grasp_only(n
     file_cell = load_cell(DEFAULT_CELL)
     changed = cell_overrides(file_cell, s.cell)
     assert all(k.startswith(("workpiece.", "layout.clearance_margin_m")) or k == "robots" for k in changed), changed
-    r2 = s.cell.robots[1]
-    assert s.cell.robots[0] == file_cell.robots[0] and s.cell.robots[2] == file_cell.robots[2]
-    assert r2 == replace(file_cell.robots[1], grasp_xyz_m=r2.grasp_xyz_m, grasp_rpy_rad=r2.grasp_rpy_rad)
-    assert r2.grasp_xyz_m != file_cell.robots[1].grasp_xyz_m
+    # Only the transfer robots' grasps change (robot 2 holds the branch on its axis); the welder is the cell's.
+    assert s.cell.robots[2] == file_cell.robots[2]
+    for mine, theirs in zip(s.cell.robots[:2], file_cell.robots[:2], strict=True):
+        assert mine == replace(theirs, grasp_xyz_m=mine.grasp_xyz_m, grasp_rpy_rad=mine.grasp_rpy_rad)
+    assert s.cell.robots[1].grasp_xyz_m != file_cell.robots[1].grasp_xyz_m
     # The disturbance and robot 2's base error are the paper scenario's.
     paper = load_scenario("paper")
     assert s.spec.disturbance == paper.spec.disturbance and s.base_error == paper.base_error
