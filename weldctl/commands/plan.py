@@ -1,6 +1,7 @@
 """`weldctl plan`: plan the weld on the configured cell, print a summary, optionally write plan files and plots."""
 
 import json
+import math
 import sys
 
 from tqdm import tqdm
@@ -12,6 +13,8 @@ from weldctl.paths import DEFAULT_CELL
 def register(subparsers) -> None:
     parser = subparsers.add_parser("plan", help="plan the weld: initial position, object and joint trajectories")
     parser.add_argument("--config", default=str(DEFAULT_CELL), help="cell TOML (default: %(default)s)")
+    parser.add_argument("--scenario", metavar="NAME",
+                        help="plan a scenario's cell (its [cell] table over the cell file), e.g. lateral45")
     parser.add_argument("--out", metavar="DIR", help="write plan.npz, plan.json and PNG plots here")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     parser.add_argument("--no-optimise", action="store_true", help="keep the nominal initial weld position")
@@ -21,7 +24,12 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from weldctl.planning.plan import Planner
 
-    cell = load_cell(args.config)
+    if args.scenario:
+        from weldctl.scenario import load_scenario
+
+        cell = load_scenario(args.scenario, args.config).cell
+    else:
+        cell = load_cell(args.config)
     planner = Planner(cell)
     bar = tqdm(total=100, desc="planning", unit="%", file=sys.stderr, disable=None,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}")
@@ -53,6 +61,9 @@ def run(args) -> int:
     if s["indices"]:
         for key in ("datbdmm", "fm", "gje"):
             print(f"  {key:8s} {s['indices'][key]:9.4f} at the optimum, {s['nominal_indices'][key]:9.4f} nominal")
+    lo, hi = s["dihedral_deg_range"]
+    print(f"  joint: branch at {math.degrees(s['branch_angle_rad']):g} deg, offset {s['branch_offset_m'] * 1000:g} mm; "
+          f"dihedral angle {lo:.1f} to {hi:.1f} deg")
     print(f"  weld {s['seam_length_m'] * 1000:.1f} mm at {s['travel_speed_m_s'] * 1000:.2f} mm/s: "
           f"{s['weld_duration_s']:.2f} s, {s['samples']} samples; approach {s['approach_duration_s']:.2f} s")
     print(f"  torch on seam within {s['max_seam_error_m'] * 1000:.2e} mm, "
