@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from weldctl.errors import ConfigError
 from weldctl.paths import DEFAULT_CELL
-from weldctl.schema import Context, choice, num, parse, sub, text, vec
+from weldctl.schema import Context, Spec, choice, num, parse, sub, text, vec
 
 PI = math.pi
 # Worst-case bit-stuffed standard CAN frame with n data bytes: 55 + 10 n bits (PROTOCOLS.md section 2).
@@ -167,6 +167,39 @@ class Workpiece:
 
 
 @dataclass(frozen=True, kw_only=True)
+class Weave:
+    """The torch's side-to-side motion across the seam (along s of the weld frame) during one pass."""
+
+    pattern: str = choice("none", "zigzag", default="none",
+                          help="zigzag: jerk-limited moves edge to edge, with an optional dwell at each edge")
+    amplitude_m: float = num(0.0, 0.01, default=0.0, unit="m", help="from the centre to each edge")
+    frequency_hz: float = num(0.0, 10.0, default=1.0, lo_open=True, unit="Hz", help="full side-to-side cycles")
+    dwell_s: float = num(0.0, 2.0, default=0.0, unit="s", help="pause at each edge")
+    accel_max_m_s2: float = num(0.01, 100.0, default=0.5, unit="m/s^2")
+    jerk_max_m_s3: float = num(0.1, 1e5, default=20.0, unit="m/s^3",
+                               help="the welder turns this into joint jerk by ~1/0.5 m: keep it well below")
+
+    def check(self, ctx: Context, path: str) -> None:
+        if self.pattern != "none" and not self.dwell_s < 0.5 / self.frequency_hz:
+            ctx.fail(f"{path}.dwell_s", f"= {self.dwell_s} must be below half a weave period, 0.5 / frequency_hz = "
+                     f"{0.5 / self.frequency_hz:g} s (the torch must move between the edges)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class WeldPass:
+    """One pass of a multi-pass weld, in the weld frame [t, s, b] at the seam point (docs/PASSES.md)."""
+
+    name: str = text(help="root, hot, fill, cap, ...")
+    offset_bisector_m: float = num(-0.02, 0.02, default=0.0, unit="m", help="along b, out of the fillet")
+    offset_across_m: float = num(-0.02, 0.02, default=0.0, unit="m", help="along s, across the seam")
+    travel_speed_m_s: float = num(0.0005, 0.1, unit="m/s")
+    travel_angle_rad: float = num(-0.7, 0.7, default=0.0, unit="rad", help="torch tilt along t (push > 0)")
+    work_angle_rad: float = num(-0.7, 0.7, default=0.0, unit="rad", help="torch tilt about t, towards s")
+    internal_force_n: float = num(0.0, 60.0, default=15.0, unit="N", help="the press during this pass")
+    weave: Weave = sub(Weave)
+
+
+@dataclass(frozen=True, kw_only=True)
 class Seam:
     travel_speed_m_s: float = num(0.0005, 0.1, unit="m/s")
     travel_accel_m_s2: float = num(0.001, 10.0, default=0.05, unit="m/s^2")
@@ -176,6 +209,12 @@ class Seam:
     theta_start_rad: float = num(-2 * PI, 2 * PI, default=0.0, unit="rad")
     sweep_rad: float = num(0.0, 2 * PI, default=2 * PI, lo_open=True, unit="rad")
     weld_yaw_rad: float = num(-PI, PI, default=0.0, unit="rad", help="F_d: yaw of the constant weld frame")
+    # Multi-pass welds (docs/PASSES.md): none = the single pass above.
+    passes: tuple[WeldPass, ...] = field(default=(), metadata={"spec": Spec()})
+    reposition_lift_m: float = num(0.005, 0.1, default=0.03, unit="m",
+                                   help="between passes the torch lifts this far along b, arc off")
+    reposition_speed_m_s: float = num(0.001, 0.1, default=0.03, unit="m/s",
+                                      help="seam speed of the arc-off return to the start between passes")
 
 
 @dataclass(frozen=True, kw_only=True)

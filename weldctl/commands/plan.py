@@ -33,7 +33,7 @@ def run(args) -> int:
     planner = Planner(cell)
     bar = tqdm(total=100, desc="planning", unit="%", file=sys.stderr, disable=None,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}")
-    weights = {"layout": 85, "joints": 5, "collisions": 10}
+    weights = {"layout": 85, "joints": 5, "collisions": 10, "passes": 0}
     done: dict[str, float] = {}
 
     def progress(stage: str, fraction: float):

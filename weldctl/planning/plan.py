@@ -17,6 +17,7 @@ from weldctl.planning.chain import CellKinematics, require, translation
 from weldctl.planning.collision import CellCollision, ClearanceReport
 from weldctl.planning.layout import LayoutProblem, LayoutResult, optimise_layout
 from weldctl.planning.moves import joint_move
+from weldctl.planning.passes import PassPlan, plan_passes
 from weldctl.planning.trajectory import ObjectTrajectory, seam_time_law
 
 # The time law is slowed by this factor at a time until every joint limit holds.
@@ -44,6 +45,7 @@ class Plan:
     summary: dict
     layout: LayoutResult | None = None
     notes: list[str] = field(default_factory=list)
+    passes: list[PassPlan] = field(default_factory=list)
 
     NPZ_KEYS = ("t", "theta", "q", "T_workpiece_world", "T_base_world", "T_tcp_flange", "T_flange_world",
                 "pipe_radii", "urdf", "flange_frame")
@@ -53,6 +55,14 @@ class Plan:
         out.mkdir(parents=True, exist_ok=True)
         np.savez(out / "plan.npz", **{k: getattr(self, k) for k in self.NPZ_KEYS})
         np.savez(out / "approach.npz", q=self.approach_q)
+        if self.passes:
+            # A multi-pass weld (docs/PASSES.md): segment i's arrays as seg{i}_<name>, in the order they run.
+            arrays = {"names": np.array([p.name for p in self.passes]),
+                      "kinds": np.array([p.kind for p in self.passes])}
+            for i, p in enumerate(self.passes):
+                for key in ("t", "theta", "q", "offset_weld_m", "T_workpiece_world"):
+                    arrays[f"seg{i}_{key}"] = getattr(p, key)
+            np.savez(out / "passes.npz", **arrays)
         (out / "plan.json").write_text(json.dumps(self.summary, indent=2) + "\n")
 
     @classmethod
@@ -149,6 +159,13 @@ class Planner:
         approach = joint_move(home, q[0], *lim, period)
         stages["approach_s"] = time.perf_counter() - t3
 
+        passes: list[PassPlan] = []
+        if cell.seam.passes:
+            t4 = time.perf_counter()
+            passes = plan_passes(self, T_o_world, q[0], period)
+            report("passes", 1.0)
+            stages["passes_s"] = time.perf_counter() - t4
+
         T_flange_world = self.kin.fk_flange_world(q)
         T_workpiece_world = T_o_world @ path.T_m_o
         metrics = plan_metrics(self.kin, T_flange_world, T_workpiece_world, geo, theta, cell.seam.position_mode)
@@ -173,6 +190,7 @@ class Planner:
             "approach_duration_s": (len(approach) - 1) * period,
             "layout_evaluations": layout.evaluations if layout else 0,
             "notes": notes,
+            "passes": [p.summary for p in passes],
             "stages_s": stages,
             "planning_time_s": time.perf_counter() - t0,
         }
@@ -183,7 +201,7 @@ class Planner:
                                                                  cell.workpiece.upper_radius_m]),
             urdf=np.array([repo_relative(cell.urdf_path(r)) for r in cell.robots]),
             flange_frame=np.array([r.flange_frame for r in cell.robots]),
-            approach_q=approach, summary=summary, layout=layout, notes=notes,
+            approach_q=approach, summary=summary, layout=layout, notes=notes, passes=passes,
         )
 
     def _limit_ratio(self, q: np.ndarray, period: float) -> tuple[float, str]:
