@@ -130,22 +130,73 @@ class Bus:
 
 @dataclass(frozen=True, kw_only=True)
 class Workpiece:
-    lower_radius_m: float = num(0.005, 1.0, unit="m", help="R, pipe Ra, axis x_o")
-    upper_radius_m: float = num(0.005, 1.0, unit="m", help="r, pipe Rb, axis z_o")
+    lower_radius_m: float = num(0.005, 1.0, unit="m", help="R, pipe Ra (the main pipe), axis x_o")
+    upper_radius_m: float = num(0.005, 1.0, unit="m", help="r, pipe Rb (the branch), r <= R")
     lower_length_m: float = num(0.01, 3.0, unit="m")
-    upper_length_m: float = num(0.01, 3.0, unit="m", help="from the lower pipe's top line to the free end")
+    upper_length_m: float = num(0.01, 3.0, unit="m",
+                                help="along the branch axis, from where it meets the main pipe to the free end")
     wall_m: float = num(0.0005, 0.1, unit="m")
     density_kg_m3: float = num(10.0, 20000.0, unit="kg/m^3")
+    # docs/SEAM.md: the branch axis runs along (cos beta, 0, sin beta) through (0, e, 0) in o.
+    branch_angle_rad: float = num(PI / 6, PI / 2, default=PI / 2, unit="rad",
+                                  help="beta, between the main and the branch axis (pi/2: orthogonal)")
+    branch_offset_m: float = num(-1.0, 1.0, default=0.0, unit="m",
+                                 help="e, the branch axis' offset from the main axis along y_o, |e| <= R - r")
 
     def check(self, ctx: Context, path: str) -> None:
-        if not self.upper_radius_m < self.lower_radius_m:
-            ctx.fail(f"{path}.upper_radius_m", f"= {self.upper_radius_m} must be below lower_radius_m = "
-                     f"{self.lower_radius_m} m (r < R: the upper pipe sits on the lower one)")
+        R, r, e = self.lower_radius_m, self.upper_radius_m, self.branch_offset_m
+        if not r <= R:
+            ctx.fail(f"{path}.upper_radius_m", f"= {r} must be below lower_radius_m = {R} m, or equal to it "
+                     "(r <= R: the branch pipe sits on the main one)")
+        # The same slack as the seam's own check, so that e typed as R - r is taken.
+        if not abs(e) <= (R - r) + 1e-12 * R:
+            ctx.fail(f"{path}.branch_offset_m", f"= {e} must satisfy |e| <= R - r = {R - r:.6g} m (lower_radius_m "
+                     f"{R} m, upper_radius_m {r} m: a larger offset leaves the branch overhanging the main pipe)")
         if not self.wall_m < self.upper_radius_m:
             ctx.fail(f"{path}.wall_m", f"= {self.wall_m} must be below upper_radius_m = {self.upper_radius_m} m")
         if not self.lower_length_m > 2 * self.upper_radius_m:
             ctx.fail(f"{path}.lower_length_m", f"= {self.lower_length_m} must be above 2 * upper_radius_m = "
                      f"{2 * self.upper_radius_m} m (the upper pipe must sit on it)")
+        from weldctl.seam import seam_of
+
+        x_m = np.abs(seam_of(self).point(np.linspace(0.0, 2 * PI, 3601))[:, 0]).max()
+        if not self.lower_length_m > 2 * x_m:
+            ctx.fail(f"{path}.lower_length_m", f"= {self.lower_length_m} must be above 2 max|x| of the seam = "
+                     f"{2 * x_m:.6g} m (branch_angle_rad = {self.branch_angle_rad}: the main pipe is centred on "
+                     "the origin of o and the whole seam must lie on it)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Weave:
+    """The torch's side-to-side motion across the seam (along s of the weld frame) during one pass."""
+
+    pattern: str = choice("none", "zigzag", default="none",
+                          help="zigzag: jerk-limited moves edge to edge, with an optional dwell at each edge")
+    amplitude_m: float = num(0.0, 0.01, default=0.0, unit="m", help="from the centre to each edge")
+    frequency_hz: float = num(0.0, 10.0, default=1.0, lo_open=True, unit="Hz", help="full side-to-side cycles")
+    dwell_s: float = num(0.0, 2.0, default=0.0, unit="s", help="pause at each edge")
+    accel_max_m_s2: float = num(0.01, 100.0, default=0.5, unit="m/s^2")
+    jerk_max_m_s3: float = num(0.1, 1e5, default=20.0, unit="m/s^3",
+                               help="the welder turns this into joint jerk by ~1/0.5 m: keep it well below")
+
+    def check(self, ctx: Context, path: str) -> None:
+        if self.pattern != "none" and not self.dwell_s < 0.5 / self.frequency_hz:
+            ctx.fail(f"{path}.dwell_s", f"= {self.dwell_s} must be below half a weave period, 0.5 / frequency_hz = "
+                     f"{0.5 / self.frequency_hz:g} s (the torch must move between the edges)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class WeldPass:
+    """One pass of a multi-pass weld, in the weld frame [t, s, b] at the seam point (docs/PASSES.md)."""
+
+    name: str = text(help="root, hot, fill, cap, ...")
+    offset_bisector_m: float = num(-0.02, 0.02, default=0.0, unit="m", help="along b, out of the fillet")
+    offset_across_m: float = num(-0.02, 0.02, default=0.0, unit="m", help="along s, across the seam")
+    travel_speed_m_s: float = num(0.0005, 0.1, unit="m/s")
+    travel_angle_rad: float = num(-0.7, 0.7, default=0.0, unit="rad", help="torch tilt along t (push > 0)")
+    work_angle_rad: float = num(-0.7, 0.7, default=0.0, unit="rad", help="torch tilt about t, towards s")
+    internal_force_n: float = num(0.0, 60.0, default=15.0, unit="N", help="the press during this pass")
+    weave: Weave = sub(Weave)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,6 +209,12 @@ class Seam:
     theta_start_rad: float = num(-2 * PI, 2 * PI, default=0.0, unit="rad")
     sweep_rad: float = num(0.0, 2 * PI, default=2 * PI, lo_open=True, unit="rad")
     weld_yaw_rad: float = num(-PI, PI, default=0.0, unit="rad", help="F_d: yaw of the constant weld frame")
+    # Multi-pass welds (docs/PASSES.md): none = the single pass above.
+    passes: tuple[WeldPass, ...] = field(default=(), metadata={"spec": Spec()})
+    reposition_lift_m: float = num(0.005, 0.1, default=0.03, unit="m",
+                                   help="between passes the torch lifts this far along b, arc off")
+    reposition_speed_m_s: float = num(0.001, 0.1, default=0.03, unit="m/s",
+                                      help="seam speed of the arc-off return to the start between passes")
 
 
 @dataclass(frozen=True, kw_only=True)

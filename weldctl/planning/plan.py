@@ -18,6 +18,7 @@ from weldctl.planning.chain import require
 from weldctl.planning.collision import CellCollision, ClearanceReport
 from weldctl.planning.layout import LayoutProblem, LayoutResult, optimise_layout
 from weldctl.planning.moves import joint_move
+from weldctl.planning.passes import PassPlan, plan_passes
 from weldctl.planning.trajectory import ObjectTrajectory, seam_time_law
 
 # The time law is slowed by this factor at a time until every joint limit holds.
@@ -45,6 +46,7 @@ class Plan:
     summary: dict
     layout: LayoutResult | None = None
     notes: list[str] = field(default_factory=list)
+    passes: list[PassPlan] = field(default_factory=list)
 
     NPZ_KEYS = ("t", "theta", "q", "T_workpiece_world", "T_base_world", "T_tcp_flange", "T_flange_world",
                 "pipe_radii", "urdf", "flange_frame")
@@ -54,6 +56,14 @@ class Plan:
         out.mkdir(parents=True, exist_ok=True)
         np.savez(out / "plan.npz", **{k: getattr(self, k) for k in self.NPZ_KEYS})
         np.savez(out / "approach.npz", q=self.approach_q)
+        if self.passes:
+            # A multi-pass weld (docs/PASSES.md): segment i's arrays as seg{i}_<name>, in the order they run.
+            arrays = {"names": np.array([p.name for p in self.passes]),
+                      "kinds": np.array([p.kind for p in self.passes])}
+            for i, p in enumerate(self.passes):
+                for key in ("t", "theta", "q", "offset_weld_m", "T_workpiece_world"):
+                    arrays[f"seg{i}_{key}"] = getattr(p, key)
+            np.savez(out / "passes.npz", **arrays)
         summary = {"format": PLAN_FORMAT, "version": PLAN_VERSION, **self.summary}
         (out / "plan.json").write_text(json.dumps(summary, indent=2) + "\n")
 
@@ -153,8 +163,9 @@ class Planner:
 
     def __init__(self, cell: Cell):
         self.cell = cell
-        self.kin = CellKinematics(cell)
         self.traj = ObjectTrajectory(cell)
+        check_joint(cell, self.traj.geometry)
+        self.kin = CellKinematics(cell)
         self.collision = CellCollision(cell, self.kin.T_flange_obj)
         self.layout_problem = LayoutProblem(cell, self.kin, self.traj, self.collision)
 
@@ -226,10 +237,18 @@ class Planner:
         approach = joint_move(home, q[0], *lim, period)
         stages["approach_s"] = time.perf_counter() - t3
 
+        passes: list[PassPlan] = []
+        if cell.seam.passes:
+            t4 = time.perf_counter()
+            passes = plan_passes(self, T_o_world, q[0], period)
+            report("passes", 1.0)
+            stages["passes_s"] = time.perf_counter() - t4
+
         T_flange_world = self.kin.fk_flange_world(q)
         T_workpiece_world = T_o_world @ path.T_m_o
         metrics = plan_metrics(self.kin, T_flange_world, T_workpiece_world, geo, theta, cell.seam.position_mode)
         ind = layout.indices if layout else None
+        d = geo.dihedral(theta)
         summary = {
             "initial_position_m": [float(x) for x in x_obj],
             "objective": layout.objective if layout else None,
@@ -243,9 +262,13 @@ class Planner:
             "min_clearance_pair": list(clear.pair),
             "travel_speed_m_s": v,
             "seam_length_m": length_m,
+            "branch_angle_rad": cell.workpiece.branch_angle_rad,
+            "branch_offset_m": cell.workpiece.branch_offset_m,
+            "dihedral_deg_range": [float(np.degrees(d.min())), float(np.degrees(d.max()))],
             "approach_duration_s": (len(approach) - 1) * period,
             "layout_evaluations": layout.evaluations if layout else 0,
             "notes": notes,
+            "passes": [p.summary for p in passes],
             "stages_s": stages,
             "planning_time_s": time.perf_counter() - t0,
         }
@@ -256,7 +279,7 @@ class Planner:
                                                                  cell.workpiece.upper_radius_m]),
             urdf=np.array([repo_relative(cell.urdf_path(r)) for r in cell.robots]),
             flange_frame=np.array([r.flange_frame for r in cell.robots]),
-            approach_q=approach, summary=summary, layout=layout, notes=notes,
+            approach_q=approach, summary=summary, layout=layout, notes=notes, passes=passes,
         )
 
     def _limit_ratio(self, q: np.ndarray, period: float) -> tuple[float, str]:
@@ -279,6 +302,36 @@ class Planner:
             if scaled > worst:
                 worst, why = scaled, f"{names[j]} would reach {d[j]:.3g} {unit}, limit {lim[j]:.3g}"
         return worst, why
+
+
+# Robot 2's TCP must lie on the branch axis within this (it holds the branch there, as robot 1 holds the main pipe
+# on its axis); a grasp typed for another joint is the usual way to miss it.
+GRASP_AXIS_TOLERANCE_M = 1e-3
+
+
+def check_joint(cell: Cell, geo) -> None:
+    """Refuse a joint the flat-position planner cannot weld, or a branch robot 2 does not hold (docs/SEAM.md)."""
+    w = cell.workpiece
+    tangent = geo.tangent_points()
+    if tangent.size:
+        where = ", ".join(f"{np.degrees(t):.0f}" for t in tangent)
+        raise PlanningError(
+            f"{cell.source}: workpiece.branch_offset_m = {w.branch_offset_m} is at its bound |e| = R - r = "
+            f"{w.lower_radius_m - w.upper_radius_m:.6g} m: at theta = {where} deg the pipe walls are tangent "
+            "(dihedral 180 deg, no fillet) and the seam has a corner, so no weld frame and no flat position "
+            "exist there; keep |e| below R - r")
+    grasp = cell.robots[1].T_tcp_obj[:3, 3] - geo.T_branch_o[:3, 3]
+    a = geo.branch_axis
+    along = float(grasp @ a)
+    off_axis = float(np.linalg.norm(grasp - along * a))
+    end = geo.crown_axial_m + w.upper_length_m
+    if off_axis > GRASP_AXIS_TOLERANCE_M or not geo.crown_axial_m <= along <= end + GRASP_AXIS_TOLERANCE_M:
+        on_axis = geo.T_branch_o[:3, 3] + min(max(along, geo.crown_axial_m), end) * a
+        raise PlanningError(
+            f"{cell.source}: robots[1].grasp_xyz_m = {list(cell.robots[1].grasp_xyz_m)} is {off_axis * 1000:.1f} mm "
+            f"off the branch axis, {along:.4f} m along it (the branch runs from {geo.crown_axial_m:.4f} to "
+            f"{end:.4f} m): robot 2 holds the branch on its axis, e.g. at {[round(float(x), 6) for x in on_axis]} "
+            f"for branch_angle_rad = {w.branch_angle_rad}, branch_offset_m = {w.branch_offset_m}")
 
 
 def plan_metrics(kin: CellKinematics, T_flange_world: np.ndarray, T_workpiece_world: np.ndarray, geo,
