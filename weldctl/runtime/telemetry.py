@@ -10,7 +10,9 @@ the buffer is full; `flush()` moves buffered bytes to a non-blocking pipe. Regul
 (a write to the page cache can still stall on writeback or a slow disk), so the robust sink is a separate
 writer *process* fed by that pipe (`TelemetryWriter.to_process`): when the disk stalls, the pipe fills,
 `flush()` writes nothing, the buffer fills, and records are dropped and counted, while the cycle goes on.
-Lockstep runs use the synchronous file or in-memory sinks: same format, nothing dropped.
+Lockstep runs use the synchronous file or in-memory sinks: same format, nothing dropped. A path ending in
+.mcap gets MCAP instead (weldctl.runtime.mcap_log), converted by the writer child (or `to_file`) from the
+same stream, so the cycle's side does not change.
 """
 
 from __future__ import annotations
@@ -359,8 +361,11 @@ class TelemetryWriter:
 
     @classmethod
     def to_file(cls, path: str | os.PathLike, *, period_s: float, config: dict, **kw) -> TelemetryWriter:
-        """Write `path` synchronously (lockstep runs: every record lands, writes may block)."""
-        return cls(_StreamSink(open(path, "wb"), owns=True), period_s=period_s, config=config, **kw)
+        """Write `path` synchronously (lockstep runs: every record lands, writes may block); MCAP for a path
+        ending in .mcap (weldctl.runtime.mcap_log)."""
+        from weldctl.runtime.mcap_log import open_output
+
+        return cls(_StreamSink(open_output(path), owns=True), period_s=period_s, config=config, **kw)
 
     @classmethod
     def in_memory(cls, *, period_s: float, config: dict, **kw) -> TelemetryWriter:
@@ -587,8 +592,10 @@ def _writer_main(argv: list[str]) -> int:
         return _service_loop(stdin, sys.stdout.buffer)
     if not args.path:
         parser.error("a path, or --service")
+    from weldctl.runtime.mcap_log import open_output
+
     try:
-        out = open(args.path, "wb")
+        out = open_output(args.path)
     except OSError as exc:
         print(f"cannot open {args.path}: {exc}", file=sys.stderr)
         return 1
@@ -608,6 +615,8 @@ def _service_loop(stdin, stdout) -> int:
     """The service child: OPEN / DATA / CLOSE frames until EOF; a reply frame per OPEN (opened or error),
     per CLOSE (closed) and per failed write (error; the file is then dropped). Data of an unknown file
     (its open failed) is discarded."""
+    from weldctl.runtime.mcap_log import open_output
+
     files: dict[int, object] = {}
     reader = FrameReader()
 
@@ -626,7 +635,7 @@ def _service_loop(stdin, stdout) -> int:
             if kind == OPEN:
                 path = os.fsdecode(f[5:])
                 try:
-                    files[fid] = open(path, "wb")
+                    files[fid] = open_output(path)  # MCAP for a .mcap path: converted here, off the cycle
                     reply(fid, "opened")
                 except OSError as exc:
                     reply(fid, "error", f"cannot open {path}: {exc}")
@@ -634,8 +643,9 @@ def _service_loop(stdin, stdout) -> int:
                 try:
                     files[fid].write(f[5:])
                     files[fid].flush()  # into the page cache now: a daemon crash loses at most the queue
-                except OSError as exc:
-                    files.pop(fid).close()
+                except (OSError, ValueError) as exc:  # ValueError: msgpack or MCAP of a bad stream
+                    with contextlib.suppress(OSError, ValueError):
+                        files.pop(fid).close()
                     reply(fid, "error", f"write failed: {exc}")
             elif kind == CLOSE:
                 fh = files.pop(fid, None)
