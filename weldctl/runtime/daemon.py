@@ -781,6 +781,8 @@ class Daemon:
             / max(1, self.ctrl.n_samples - 1),
             "h_int_n": out.h_int_obj[:3].tolist(),
             "h_int_des_n": cs.h_int_des[:3].tolist(),
+            "h_ext_n": out.h_ext_obj[:3].tolist(),  # the operator screen plots both loops
+            "h_ext_des_n": cs.h_ext_des[:3].tolist(),
             "robots": robots,
             "sensor_age_cycles": self.ft_age.tolist(),
             "telemetry_records": self.telemetry_records,
