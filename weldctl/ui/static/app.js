@@ -32,7 +32,8 @@ async function checkToken() {
   }
 }
 
-$("token-set").addEventListener("click", () => {
+$("token-form").addEventListener("submit", (e) => {
+  e.preventDefault();
   token = $("token").value.trim();
   sessionStorage.setItem("weldctl-token", token);
   $("token").value = "";
@@ -135,6 +136,15 @@ const cam = { yaw: -0.9, pitch: 0.45, dist: 3.2, target: [0.9, 0.0, 0.55] };
   }, { passive: false });
 })();
 
+function fitCamera() {
+  // Look at the middle of the robots' bases, half a metre up, from far enough to see all three.
+  const b = scene.bases_world, n = b.length;
+  const c = [0, 1, 2].map((k) => b.reduce((s, p) => s + p[k], 0) / n);
+  const span = Math.max(...b.map((p) => Math.hypot(p[0] - c[0], p[1] - c[1])));
+  cam.target = [c[0], c[1], c[2] + 0.5];
+  cam.dist = Math.max(1.5, 1.6 * span + 0.9);
+}
+
 function project(p, W, H) {
   // World z up. Turn by yaw about z, tilt by pitch about the camera's x; the camera stands dist behind the
   // target along the view axis; a pinhole projection onto the canvas.
@@ -222,7 +232,9 @@ function updateJoints(st) {
       bar.classList.toggle("near", f(q) < 3 || f(q) > 97);
       $(`jv-${i}-${j}`).textContent = `${(q * 180 / Math.PI).toFixed(1)}°`;
     });
-    const d = $(`drives-${i}`);
+    const d = $(`drives-${i}`), key = r.drive_states.join(",");
+    if (d.dataset.key === key) return; // rebuilt only when a drive changes state
+    d.dataset.key = key;
     d.textContent = "";
     r.drive_states.forEach((s, j) => {
       const chip = document.createElement("span");
@@ -287,9 +299,12 @@ function render(snap) {
       .forEach(([id, v]) => { $(id).textContent = fmt(v, 0); });
     $("ipcmax").textContent = `${fmt(sx.ipc_max_us, 0)} µs (cycle ${sx.ipc_max_cycle})`;
   }
-  const ev = $("events");
+  const ev = $("events"), events = snap.events || [];
+  const evKey = events.length ? `${events.length}:${events[events.length - 1].t_wall}` : "0";
+  if (ev.dataset.key === evKey) return; // the list is rebuilt only when something happened
+  ev.dataset.key = evKey;
   ev.textContent = "";
-  for (const e of (snap.events || []).slice().reverse()) {
+  for (const e of events.slice().reverse()) {
     const li = document.createElement("li");
     li.className = e.ok ? "" : "bad";
     li.textContent = `${new Date(e.t_wall * 1000).toLocaleTimeString()} ${e.client} ${e.cmd}: ${e.message}`;
@@ -297,14 +312,19 @@ function render(snap) {
   }
 }
 
-let frameQueued = false;
+// The canvases are drawn at most 10 times a second (the numbers change at the push's 20 Hz): a pendant's
+// browser often renders in software, and it may share its CPU with the cell's own processes.
+const DRAW_PERIOD_MS = 100;
+let frameQueued = false, lastDraw = 0, drawCount = 0;
 function redraw() {
   if (frameQueued) return;
   frameQueued = true;
-  requestAnimationFrame(() => {
+  setTimeout(() => requestAnimationFrame(() => {
     frameQueued = false;
-    plotInt.draw(); plotExt.draw(); plotTorch.draw(); drawHistogram(); draw3d();
-  });
+    lastDraw = performance.now();
+    plotInt.draw(); plotExt.draw(); plotTorch.draw(); draw3d();
+    if (drawCount++ % 10 === 0) drawHistogram();
+  }), Math.max(0, DRAW_PERIOD_MS - (performance.now() - lastDraw)));
 }
 
 function connect() {
@@ -314,7 +334,7 @@ function connect() {
     const msg = JSON.parse(e.data);
     if (msg.type === "hello") {
       scene = msg.scene;
-      if (scene) buildJoints();
+      if (scene) { buildJoints(); fitCamera(); }
     } else if (msg.type === "snap") {
       render(msg);
       redraw();

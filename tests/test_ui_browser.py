@@ -1,0 +1,267 @@
+"""`weldctl ui` as an operator uses it: headless Chromium (Playwright) against `weldctl ui` + daemon + sim-cell on
+loopback. The page loads without console errors, the values move, the 3D view draws, a weld runs start to end
+from the page's buttons (recorded as MCAP and read back), STOP stops a second one, a wrong token is refused.
+
+Slow (about three minutes) and skipped cleanly without Playwright or Chromium: `python3 -m pip install playwright`
+and `apt-get install chromium`, then `python3 -m pytest -m slow tests/test_ui_browser.py`. Screenshots go to the
+test's directory (printed), or to $WELDCTL_UI_SHOTS when set.
+"""
+
+import contextlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or "/usr/bin/chromium"
+LAUNCH_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync"]
+
+
+def _playwright():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (python3 -m pip install playwright)")
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("no Chromium at /usr/bin/chromium (apt-get install chromium)")
+    return sync_playwright
+
+
+@contextlib.contextmanager
+def cell_on_loopback(work: Path):
+    """sim-cell (grippers open, the pipes in their fixture, so the wrists can be calibrated first) and the daemon,
+    placed as `weldctl demo` places them; yields the daemon's socket path and the cell file."""
+    import socket
+
+    from weldctl.commands.demo import DEMO_WATCHDOG_FLOOR_MS, SIM_CELL_NICE, _spawn, _stop
+    from weldctl.paths import DEFAULT_CELL
+    from weldctl.planning.plan import Planner
+    from weldctl.scenario import load_scenario
+    from weldctl.sim.cell import cell_toml_with_ports, free_ports
+
+    can_port, = free_ports(1)
+    cell_path = cell_toml_with_ports(DEFAULT_CELL, work, can_port, free_ports(2, kind=socket.SOCK_DGRAM))
+    Planner(load_scenario("paper", cell_path).cell).plan(optimise=False).save(work / "plan")
+    cpus = sorted(os.sched_getaffinity(0))
+    cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
+    cellp = daemon = None
+    try:
+        cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", "paper", "--plan", str(work / "plan"),
+                        "--control", str(work / "sim-cell.sock"), "--status-every", "0", "--released", "--fifo-priority", "0",
+                        "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS), "--cpu", str(cpu_cell)],
+                       work / "sim-cell.log", "sim-cell ready")
+        with contextlib.suppress(OSError):  # as the demo runs it (needs privilege)
+            os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
+        daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket",
+                         str(work / "weldctl.sock"), "--fifo-priority", "50", "--cpu", str(cpu_daemon)],
+                        work / "daemon.log", "weldctl daemon ready")
+        yield work / "weldctl.sock", cell_path
+    finally:
+        _stop(daemon)
+        _stop(cellp)
+
+
+@contextlib.contextmanager
+def ui_process(sock: Path, cell_path: Path, token_file: Path, log_path: Path):
+    """`weldctl ui --port 0`; yields its address once it prints it."""
+    log = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "weldctl.cli", "ui", "--socket", str(sock), "--config",
+                             str(cell_path), "--port", "0", "--token-file", str(token_file), "--calibration-out",
+                             str(token_file.parent / "gravity.json")],
+                            stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("weldctl ui ready: "), f"weldctl ui did not start: {log_path.read_text()[-2000:]}"
+        yield line.split()[3]
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+@pytest.fixture
+def work_dir():
+    base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+    d = Path(tempfile.mkdtemp(prefix="weldctl-ui-test-", dir=base))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+class MachineTrip(AssertionError):
+    """The cell tripped on its own (the shared VM stalled a process) while the page drove it."""
+
+
+def _weld_from_the_buttons(page, mcap_path: Path, shots: Path, sim_sock: Path, held: list) -> None:
+    """enable, calibrate (the wrists, grippers open), the operator closes the grippers, approach, weld; recorded."""
+    from weldctl.runtime.ipc import IpcClient
+
+    def command(name):
+        reply = _command(page, name)
+        if "in state fault" in reply:
+            raise MachineTrip(page.locator("#trip").inner_text())
+        return reply
+
+    page.fill("#rec-path", str(mcap_path))
+    assert "record: ok" in command("record")
+    assert "enable: ok" in command("enable")
+    _wait_state(page, {"enabled"})
+    if not held:
+        count = "() => [...document.querySelectorAll('#events li')].filter((li) => li.textContent.includes(" \
+            "' ui calibrate: ')).length"
+        before = page.evaluate(count)  # the events of earlier attempts stay in the list
+        assert "calibrate: ok" in command("calibrate")
+        page.wait_for_function(f"() => ({count})() > {before}", timeout=240_000)
+        done = [t for t in page.locator("#events li").all_inner_texts() if " ui calibrate: " in t]
+        if "fitted and loaded" not in done[0]:
+            raise MachineTrip(done[0])  # the cell tripped under it (a fit refused would fail the attempts too)
+        page.screenshot(path=str(shots / "ui-calibrated.png"))
+        with IpcClient(sim_sock, timeout_s=5.0) as sim:
+            sim.call("grasp")  # the operator closes the grippers on the pipes
+        held.append(True)
+    assert "approach: ok" in command("approach")
+    _wait_state(page, {"ready"})
+    assert "weld: ok" in command("weld")
+    _wait_state(page, {"welding"})
+    deadline = time.monotonic() + 60
+    while float(page.locator("#seam").inner_text().split()[0]) < 40.0:
+        assert time.monotonic() < deadline, "the weld does not progress"
+        if _state(page) != "welding":
+            _wait_state(page, {"welding"})
+        time.sleep(0.2)
+    time.sleep(1.0)  # a little more of the force plot
+    page.screenshot(path=str(shots / "ui-welding.png"))
+    _wait_state(page, {"releasing"})
+    _wait_state(page, {"ready"})
+    page.fill("#rec-path", "")
+    assert "record: ok" in command("record")
+    page.screenshot(path=str(shots / "ui-weld-done.png"))
+
+
+def _state(page) -> str:
+    return page.locator("#state").inner_text()
+
+
+def _wait_state(page, states, timeout_s=150.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = _state(page)
+        if s in states:
+            return s
+        if s == "fault" and "fault" not in states:
+            raise MachineTrip(page.locator("#trip").inner_text())
+        time.sleep(0.1)
+    raise AssertionError(f"state {_state(page)!r}, waited for {states} for {timeout_s} s")
+
+
+def _command(page, name: str):
+    page.click(f"button[data-cmd='{name}']")
+    page.wait_for_selector("#confirm:not(.hidden)")
+    page.click("#confirm-yes")
+    page.wait_for_function(f"() => document.getElementById('reply').textContent.startsWith('{name}') && "
+                           "!document.getElementById('reply').textContent.endsWith('…')")
+    return page.locator("#reply").inner_text()
+
+
+@pytest.mark.slow
+def test_operator_welds_from_the_page_stops_a_second_weld_and_a_wrong_token_is_refused(work_dir):
+    from weldctl.runtime import mcap_log
+    from weldctl.runtime.ipc import IpcClient
+
+    sync_playwright = _playwright()
+    shots = Path(os.environ.get("WELDCTL_UI_SHOTS") or work_dir / "shots")
+    shots.mkdir(parents=True, exist_ok=True)
+    token_file = work_dir / "ui.token"
+    with cell_on_loopback(work_dir) as (sock, cell_path), \
+            ui_process(sock, cell_path, token_file, work_dir / "ui.log") as url, sync_playwright() as pw:
+        token = token_file.read_text().strip()
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1500, "height": 1250})
+            problems = []
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.goto(f"{url}#token={token}")
+            page.wait_for_function("() => document.getElementById('access').textContent === 'operator'")
+            assert "token" not in page.url  # taken off the address bar
+            c0 = page.locator("#cycle").inner_text()
+            time.sleep(1.0)
+            assert page.locator("#cycle").inner_text() != c0  # the values move
+            assert _state(page) == "disabled"
+            # The 3D view drew the robots (coloured pixels on the canvas where there was only background).
+            lit = page.evaluate("""() => { const c = document.getElementById('view3d');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
+                for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 200 && d[i] < 120) n++; return n; }""")
+            assert lit > 200, lit
+
+            mcap_path = work_dir / "weld.mcap"
+            trips = []  # faults the loaded VM caused (a stalled process: stale feedback, overruns), not the page
+            held = []
+            for _attempt in range(5):
+                try:
+                    _weld_from_the_buttons(page, mcap_path, shots, work_dir / "sim-cell.sock", held)
+                    break
+                except MachineTrip as exc:
+                    trips.append(str(exc))
+                    page.screenshot(path=str(shots / f"ui-trip-{len(trips)}.png"))
+                    if _wait_state(page, {"fault", "enabled", "ready", "disabled"}) == "fault":
+                        assert "reset: ok" in _command(page, "reset")
+                    elif _state(page) != "disabled":
+                        assert "disable: ok" in _command(page, "disable")
+                    _wait_state(page, {"disabled"})
+            else:
+                raise AssertionError(f"no weld completed in five attempts: {trips}")
+            print(f"weld completed after {len(trips)} trips of the machine: {trips}")
+
+            # A second weld, stopped from the always-visible STOP (no dialog).
+            assert "weld: ok" in _command(page, "weld")
+            _wait_state(page, {"welding"})
+            time.sleep(2.0)
+            page.click("#stop")
+            _wait_state(page, {"stopping", "fault"})
+            _wait_state(page, {"fault"})
+            assert "operator" in page.locator("#trip").inner_text()
+            page.screenshot(path=str(shots / "ui-stopped.png"))
+            refused = _command(page, "weld")
+            assert refused == "weld refused: weld refused in state fault"  # the daemon's own reason
+
+            # A viewer with a wrong token watches, but cannot command.
+            viewer = browser.new_page()
+            viewer.on("pageerror", lambda e: problems.append(f"viewer page error: {e}"))
+            viewer.goto(f"{url}#token=not-the-token")
+            viewer.wait_for_function("() => document.getElementById('access').textContent.startsWith('token refused')")
+            reply = _command(viewer, "reset")
+            assert reply.startswith("reset refused: refused: commands need the UI's token"), reply
+            assert _state(page) == "fault"  # unchanged
+            viewer.screenshot(path=str(shots / "ui-viewer-refused.png"))
+            assert "reset: ok" in _command(page, "reset")
+            _wait_state(page, {"disabled"})
+            assert problems == []
+        finally:
+            browser.close()
+        with IpcClient(sock) as client:
+            st = client.call("status")
+            deadline = time.monotonic() + 60
+            while st["telemetry_closing"]:
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+                st = client.call("status")
+    ui_log = (work_dir / "ui.log").read_text()
+    assert "command weld from 127.0.0.1: ok" in ui_log and "command reset from 127.0.0.1 refused" in ui_log
+    # The weld's recording, written as MCAP by the daemon's writer child: one message per topic per cycle.
+    counts = mcap_log.topic_counts(mcap_path)
+    _, records = mcap_log.read_mcap(mcap_path)
+    cycles = [r["cycle"] for r in records]
+    assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
+    assert set(counts.values()) == {len(records)} and "/tf" in counts and "/robot/welder/joints" in counts
+    assert {"enabled", "moving", "ready", "engaging", "welding", "releasing"} <= {r["state"] for r in records}
+    print(f"screenshots in {shots}")
