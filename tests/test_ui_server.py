@@ -302,6 +302,10 @@ def test_page_and_assets_come_from_the_package_with_no_outside_address(sock_path
             assert "default-src 'self'" in r.headers["Content-Security-Policy"]
             assert (await c.get("/static/app.js")).status == 200
             assert (await c.get("/static/../server.py")).status in (403, 404)
+            r = await c.get("/ws", headers={"Origin": "http://evil.example", "Connection": "Upgrade",
+                                            "Upgrade": "websocket", "Sec-WebSocket-Version": "13",
+                                            "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="})
+            assert r.status == 403  # another site's page cannot read the cell's state
         finally:
             await c.close()
 

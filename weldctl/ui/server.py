@@ -22,6 +22,7 @@ import stat
 import time
 from collections import deque
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
@@ -96,6 +97,7 @@ class Hub:
         self.browsers: set[Browser] = set()
         self.dropped = 0  # browsers dropped for a full queue since start
         self.published = 0
+        self._closing: set[asyncio.Task] = set()  # close handshakes under way (a reference keeps each alive)
 
     def add(self, ws: web.WebSocketResponse, remote: str) -> Browser:
         b = Browser(ws, remote, self.queue_len)
@@ -121,7 +123,9 @@ class Hub:
         log.warning("ui: browser %s dropped: %d messages unsent (it reads slower than the push)", b.remote,
                     b.queue.qsize())
         # Closing sends a close frame, which may itself wait on the slow client: in the background.
-        asyncio.get_running_loop().create_task(b.ws.close(code=4008, message=b"too slow: queue full"))
+        task = asyncio.get_running_loop().create_task(b.ws.close(code=4008, message=b"too slow: queue full"))
+        self._closing.add(task)
+        task.add_done_callback(self._closing.discard)
 
 
 def _finite(obj):
@@ -154,6 +158,7 @@ class UiServer:
         self.events: deque[dict] = deque(maxlen=EVENTS_KEPT)
         self.calibration_out = os.fspath(calibration_out)
         self.calibrating = False
+        self._calibration_task: asyncio.Task | None = None
         self.last_text = json.dumps({"type": "snap", **self.link.snapshot()})
         self.app = web.Application(middlewares=[self._headers])
         self.app.add_routes([
@@ -198,7 +203,13 @@ class UiServer:
         self.last_text = json.dumps(_finite(msg), separators=(",", ":"))
         self.hub.publish(self.last_text)
 
-    async def _ws(self, request: web.Request) -> web.WebSocketResponse:
+    async def _ws(self, request: web.Request) -> web.StreamResponse:
+        origin = request.headers.get("Origin")
+        if origin is not None and urlsplit(origin).netloc != request.host:
+            # WebSockets are not held to the same-origin rule: another site open in the operator's browser
+            # could otherwise read the cell's state from this loopback port.
+            log.warning("ui: WebSocket from %s refused: origin %s is not this page's", request.remote, origin[:100])
+            return web.Response(status=403, text="cross-origin WebSocket refused")
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
         await ws.prepare(request)
         remote = request.remote or "?"
