@@ -1,4 +1,4 @@
-"""`weldctl plot FILE --out DIR`: the paper's figures from a telemetry file (lockstep or daemon)."""
+"""`weldctl plot FILE --out DIR`: the paper's figures from a telemetry file (msgpack or MCAP; lockstep or daemon)."""
 
 from weldctl.errors import WeldctlError
 
@@ -14,7 +14,7 @@ NO_CONTROL_FIGURE = {"t": (1, 0), "h_int_true": (2, 6)}
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("plot", help="plot a telemetry file (Figs. 11, 12, 16, 19, 20)")
-    parser.add_argument("file", help="msgpack telemetry stream")
+    parser.add_argument("file", help="telemetry recording: msgpack stream or MCAP")
     parser.add_argument("--out", required=True, metavar="DIR")
     parser.set_defaults(func=run)
 
@@ -43,12 +43,17 @@ def run(args) -> int:
     from pathlib import Path
 
     from weldctl.plotting import fig11_object, fig12_internal, fig16_no_force_control, fig19_20_deviation
+    from weldctl.runtime.mcap_log import read_any
     from weldctl.runtime.telemetry import TelemetryReader
 
+    trailing = 0
     try:
-        with TelemetryReader(args.file) as reader:
-            header, records = reader.header, list(reader)
-            trailing = reader.trailing_bytes
+        if str(args.file).endswith(".mcap"):
+            header, records = read_any(args.file)
+        else:
+            with TelemetryReader(args.file) as reader:
+                header, records = reader.header, list(reader)
+                trailing = reader.trailing_bytes
     except OSError as exc:
         raise WeldctlError(f"{args.file}: {exc.strerror or exc}") from exc
     if not records:
