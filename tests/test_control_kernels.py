@@ -31,7 +31,9 @@ TOL = 1e-12
 
 @pytest.fixture(scope="module")
 def ctrl():
-    scenario = load_scenario("paper")
+    # The numpy reference runs the fixed gains: the engage identification (live gains, the identified grasp
+    # compliance) and the grasp registration are kernel-only paths with tests of their own (test_force_range.py).
+    scenario = load_scenario("paper", overrides={"control": {"schedule": {"enabled": False}, "register_grasp": False}})
     planner = Planner(scenario.cell)
     plan = planner.plan(optimise=False)
     gravity = tuple(simulate_calibration(scenario.cell, i, 1) for i in range(2))
@@ -381,8 +383,8 @@ def test_gains_and_gravity_set_later_reach_the_kernels(ctrl):
     try:
         g = old_gains.inner
         ctrl.gains = replace(old_gains, inner=replace(g, sigma=0.5 * g.sigma))
-        at = K.C_GAIN + K.GAIN_STRIDE + K.GAIN_SOB
-        assert np.array_equal(ctrl._C[at:at + 6], ctrl.gains.inner.sigma_over_B)
+        at = K.C_GAIN + K.GAIN_STRIDE + K.GAIN_SIGMA
+        assert np.array_equal(ctrl._C[at:at + 6], ctrl.gains.inner.sigma)
         zero = GravityModel(np.zeros(3), np.zeros(3), np.zeros(3), 0.0, np.zeros(3), 0.0, 0.0, 1.0)
         ctrl.set_gravity((zero, zero))
         assert not ctrl._C[K.C_GRAV:K.C_GRAV + 24].any()

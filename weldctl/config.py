@@ -337,6 +337,8 @@ class Control:
                                       help="corner of each of the two low-pass stages on robot 1's force "
                                            "behind the torch's grasp-deflection term")
     schedule: Schedule = sub(Schedule)
+    register_grasp: bool = field(default=True, metadata={"spec": Spec(
+        help="at the weld's first cycle, keep robot 2's measured offset from its plan (kernels.register_kernel)")})
     tension_clamped: bool = field(default=False, metadata={"spec": Spec(
         help="the workpiece is clamped for tension: a pulling (negative) or zero press setpoint is allowed")})
     h_int_profile: tuple[ForceStep, ...] = field(default=(), metadata={"spec": Spec(

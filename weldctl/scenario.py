@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from weldctl.config import Cell, load_cell
+from weldctl.config import Cell, load_cell, merge
 from weldctl.errors import ConfigError
 from weldctl.paths import SCENARIO_DIR
 from weldctl.schema import Context, Spec, choice, num, parse, sub, text, vec
@@ -109,8 +109,10 @@ def scenario_path(name_or_path: str) -> Path:
 
 
 def load_scenario(name_or_path: str = "paper", cell_path: str | Path | None = None,
-                  control_mode: str | None = None, seed: int | None = None) -> Scenario:
-    """Read a scenario; its [cell] table is merged over the cell file, then both are validated."""
+                  control_mode: str | None = None, seed: int | None = None,
+                  overrides: dict | None = None) -> Scenario:
+    """Read a scenario; its [cell] table is merged over the cell file, then `overrides` (a nested dict, for
+    tests and sweeps) over both; then both are validated."""
     path = scenario_path(name_or_path)
     try:
         table = tomllib.loads(path.read_text())
@@ -120,9 +122,12 @@ def load_scenario(name_or_path: str = "paper", cell_path: str | Path | None = No
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     except OSError as exc:  # a directory, no permission
         raise ConfigError(f"{path}: cannot read the scenario: {exc.strerror or exc}") from exc
-    overrides = table.pop("cell", {})
+    cell_over = table.pop("cell", {})
+    if overrides:
+        cell_over = merge(cell_over, overrides)
     if control_mode is not None:
-        overrides = {**overrides, "control": {**overrides.get("control", {}), "mode": control_mode}}
+        cell_over = merge(cell_over, {"control": {"mode": control_mode}})
+    overrides = cell_over
     if seed is not None:
         table["seed"] = seed
     spec = parse(ScenarioFile, table, Context(path))

@@ -227,7 +227,7 @@ def interruptible(body, args, name: str) -> int:
 def _run(args, state: dict) -> int:
     import numpy as np
 
-    from weldctl.commands.calibrate_ft import calibrate
+    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.config import load_cell
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner

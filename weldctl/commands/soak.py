@@ -71,7 +71,7 @@ def weld_figures(records: list[dict], period_s: float) -> dict:
 
 
 def _run(args, state: dict) -> int:
-    from weldctl.commands.calibrate_ft import calibrate
+    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.config import load_cell
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner

@@ -84,7 +84,7 @@ C_T_OBJ_TCP1 = _c.add(16)
 C_WF = _c.add(2)            # the wrench filter (one bilinear first-order stage): pole p, input gain g
 C_DF = _c.add(2)            # the grasp-deflection filter (two such stages in cascade): p, g
 ID_LAGS = 8                 # the identification's lag search: 0..ID_LAGS-1 cycles
-C_ID = _c.add(12)           # the identification's switches and bounds (CID_*)
+C_ID = _c.add(13)           # the identification's switches and bounds (CID_*)
 C_ID_WC = _c.add(ID_LAGS)   # the scheduled crossover (rad/s) per extra delay
 C_SIZE = _c.size
 GAIN_A, GAIN_SIGMA, GAIN_MAXINT, GAIN_RIGID, GAIN_B, GAIN_K, GAIN_MAXC, GAIN_KNEE, GAIN_END, GAIN_INVW, \
@@ -95,8 +95,8 @@ GAIN_STRIDE = 66
 # C_ID holds its switches and bounds, C_ID_WC the scheduled crossover (rad/s) for 0..ID_LAGS-1 extra cycles of
 # delay (0: no safe crossover), C_ID_SHAPE per loop the schedule's mass and integral ratios.
 (CID_ON, CID_K_MIN, CID_K_MAX, CID_SAFETY, CID_DH_MIN, CID_LAT_RATIO, CID_LAG_BASE, CID_EXTRA_CFG,
- CID_MASS_RATIO, CID_INT_RATIO, CID_N_MIN, CID_SHARE) = range(12)
-CID_SIZE = 12
+ CID_MASS_RATIO, CID_INT_RATIO, CID_N_MIN, CID_SHARE, CID_REGISTER) = range(13)
+CID_SIZE = 13
 # Identification status (I_ID_STATUS): what the engage found; the weld may start only on ID_OK (or ID_OFF).
 ID_OFF, ID_RUNNING, ID_OK, ID_NO_EXCITATION, ID_ABOVE_RANGE, ID_BELOW_RANGE, ID_DELAY, ID_SIGN = range(8)
 ID_STATUS_NAMES = ("off", "running", "ok", "no excitation", "stiffness above range", "stiffness below range",
@@ -1127,7 +1127,7 @@ def cycle_kernel(C, P, S, I, ft, q_fb, mode, n_samples):
     finishes the solve and interpolates). Returns the fallback mask. Not for STOPPING (see Controller.step)."""
     if I[I_REG] == 0:
         # once per weld state; pure position control (mode none, the paper's comparison) keeps the plan as is
-        if mode != MODE_NONE:
+        if mode != MODE_NONE and C[C_ID + CID_REGISTER] != 0.0:
             register_kernel(C, S, q_fb)
         I[I_REG] = 1
     estimate_kernel(C, S, ft, q_fb)

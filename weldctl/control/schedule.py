@@ -136,6 +136,7 @@ def inner_schedule(cell: Cell, period_s: float | None = None) -> InnerSchedule:
     # at least 0.1 s of samples before a provisional estimate is trusted
     c_id[K.CID_N_MIN] = max(10.0, 0.1 / lam)
     c_id[K.CID_SHARE] = sc.grasp_compliance_share
+    c_id[K.CID_REGISTER] = 1.0 if cell.control.register_grasp else 0.0
     c_id_wc = np.array([2.0 * math.pi * f for f, _ in table])
     return InnerSchedule(timing, shape, table, fc, m, lag_base, M, B, sigma, c_id, c_id_wc)
 
@@ -143,3 +144,25 @@ def inner_schedule(cell: Cell, period_s: float | None = None) -> InnerSchedule:
 def axis_margins(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming) -> Margins:
     """Margins of one axis with the given gains (fixed or scheduled) against a stiffness."""
     return margins(stiffness_n_m, gains, timing)
+
+
+def identification_refusal(ident: dict, cell) -> str:
+    """Why the weld does not start after the engage: the identified stiffness and the missing condition."""
+    sc = cell.control.schedule
+    k = ident["press_stiffness_n_m"]
+    status = ident["status"]
+    if status == "stiffness above range":
+        why = (f"above control.schedule.stiffness_max_n_m = {sc.stiffness_max_n_m:.3g} N/m: the engage gains and "
+               f"the schedule are safe only up to it")
+    elif status == "stiffness below range":
+        why = f"below control.schedule.stiffness_min_n_m = {sc.stiffness_min_n_m:.3g} N/m"
+    elif status == "no excitation":
+        why = (f"the press force rose only {abs(ident['force_rise_n']):.2f} N during the engage, below "
+               f"control.schedule.identify_min_rise_n = {sc.identify_min_rise_n} N (no contact?)")
+    elif status == "delay too long":
+        why = (f"with {ident['extra_delay_cycles']} extra cycles of delay no crossover >= "
+               f"control.schedule.crossover_min_hz = {sc.crossover_min_hz} Hz keeps the phase margin "
+               f"{sc.phase_margin_min_deg} deg and gain margin {sc.gain_margin_min_db} dB")
+    else:
+        why = status
+    return f"weld refused: identified press stiffness {k:.3g} N/m ({status}): {why}"

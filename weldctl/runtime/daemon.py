@@ -19,6 +19,8 @@ from weldctl.config import Cell
 from weldctl.control import stop as follow_stop
 from weldctl.control.cycle import ENGAGING, HOLD, RELEASING, STOPPING, WELDING, Controller, CycleInputs
 from weldctl.control.gravity import GravityModel
+from weldctl.control.kernels import CID_ON, I_ID_STATUS, ID_OK
+from weldctl.control.schedule import identification_refusal
 from weldctl.control.wrench import split_into
 from weldctl.drivers.base import AxisCommand
 from weldctl.drivers.cia402 import CW_ENABLE_OPERATION, DriveState
@@ -376,8 +378,19 @@ class Daemon:
                                "(stability bound lambda*B/(M+lambda*B))")
         self.cell = replace(self.cell, control=replace(c, **{loops[key]: loop}))
         self._plain_cell = None
-        self.ctrl.gains = loop_gains(self.cell)
+        self.ctrl.gains = loop_gains(self.cell, self.ctrl.schedule if self.ctrl.mode != "none" else None)
         return {"key": key, "value": float(value)}
+
+    def _identification_refusal(self, cs) -> Trip | None:
+        """The weld does not start unless the engage identified the press chain inside the schedule's range
+        (weldctl/control/schedule.py); the Trip names the measured stiffness and what is missing. RT-safe on
+        the path that starts the weld (an int compare); the refusal builds its message once."""
+        if self.ctrl.schedule.c_id[CID_ON] == 0.0 or cs._i[I_ID_STATUS] == ID_OK:
+            return None
+        ident = self.ctrl.identification(cs)
+        sc = self.cell.control.schedule
+        return Trip("identification", identification_refusal(ident, self.cell), ident["press_stiffness_n_m"],
+                    sc.stiffness_max_n_m, self.cycle)
 
     def trip(self, source: str | Trip, message: str = "", category: int = 2, blind: bool = False) -> None:
         """Latch the first fault; the arc goes off first, then every robot stops together along its path.
@@ -556,6 +569,10 @@ class Daemon:
                 # are still working off the ramp's lag, and the seam's first millimetres would carry it.
                 self.engage_settle_cycles += 1
                 if self.engage_settle_cycles > self.engage_settle_n:
+                    refused = self._identification_refusal(cs)
+                    if refused is not None:
+                        self.trip(refused)
+                        return
                     self.state, cs.phase = "welding", WELDING
             elif s == "welding" and cs.k >= self.ctrl.n_samples - 1:
                 self.arc_on = False
@@ -772,6 +789,9 @@ class Daemon:
                      "done_cycle": self.stop_done_cycle, "arc_off_cycle": self.arc_off_cycle,
                      "drives_disabled": self.drives_disabled},
             "torch_error_m": self.torch_error_m,
+            # what the engage identified and the inner loop's live gains (weldctl/control/schedule.py)
+            "identification": self.ctrl.identification(cs),
+            "outer_correction": out.corr_obj.tolist(),
             "calibration": None if self.cal is None else self.cal.progress(),
             "approach_mode": self.approach_mode + (" (planning)" if self.approach_pending is not None else ""),
             "approach_error": self.approach_error,

@@ -9,6 +9,7 @@ import numpy as np
 
 from weldctl.control import kernels as K
 from weldctl.control.cycle import DONE, ENGAGING, HOLD, PHASE_NAMES, RELEASING, WELDING, Controller, CycleInputs
+from weldctl.control.schedule import identification_refusal
 from weldctl.errors import PlanningError
 from weldctl.planning.plan import Plan, Planner
 from weldctl.runtime import safety
@@ -307,28 +308,6 @@ class Recorder:
             r["tcp_pos_plan"] = [r["tcp_pos_plan"][0:3], r["tcp_pos_plan"][3:6], r["tcp_pos_plan"][6:9]]
             out.append(r)
         return out
-
-
-def identification_refusal(ident: dict, cell) -> str:
-    """Why the weld does not start after the engage: the identified stiffness and the missing condition."""
-    sc = cell.control.schedule
-    k = ident["press_stiffness_n_m"]
-    status = ident["status"]
-    if status == "stiffness above range":
-        why = (f"above control.schedule.stiffness_max_n_m = {sc.stiffness_max_n_m:.3g} N/m: the engage gains and "
-               f"the schedule are safe only up to it")
-    elif status == "stiffness below range":
-        why = f"below control.schedule.stiffness_min_n_m = {sc.stiffness_min_n_m:.3g} N/m"
-    elif status == "no excitation":
-        why = (f"the press force rose only {abs(ident['force_rise_n']):.2f} N during the engage, below "
-               f"control.schedule.identify_min_rise_n = {sc.identify_min_rise_n} N (no contact?)")
-    elif status == "delay too long":
-        why = (f"with {ident['extra_delay_cycles']} extra cycles of delay no crossover >= "
-               f"control.schedule.crossover_min_hz = {sc.crossover_min_hz} Hz keeps the phase margin "
-               f"{sc.phase_margin_min_deg} deg and gain margin {sc.gain_margin_min_db} dB")
-    else:
-        why = status
-    return f"weld refused: identified press stiffness {k:.3g} N/m ({status}): {why}"
 
 
 def _vector_stats(err: np.ndarray, prefix: str) -> dict:

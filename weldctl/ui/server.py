@@ -311,7 +311,7 @@ class UiServer:
                 return asyncio.run_coroutine_threadsafe(link.call(cmd, **kw), loop).result(30.0)
 
         def work():
-            from weldctl.commands.calibrate_ft import calibrate
+            from weldctl.runtime.calibrate_client import calibrate
 
             return calibrate(_Calls(), self.cell, poses, self.calibration_out)
 
