@@ -177,14 +177,14 @@ def _segment(planner, T_o_world, name, kind, theta, offset_weld, R_torch_weld, q
     return PassPlan(name, kind, t, theta, q, offset_weld, T_work, force_n, summary)
 
 
-def _ramp(n_or_duration: float, period: float, a_max: float = 2.0, j_max: float = 20.0) -> np.ndarray:
-    """u from 0 to 1, jerk-limited, at least n_or_duration seconds (ruckig, 1 DoF)."""
+def _ramp(duration_s: float, period: float, a_max: float = 2.0, j_max: float = 20.0) -> np.ndarray:
+    """u from 0 to 1, jerk-limited, over at least duration_s (ruckig, 1 DoF)."""
     otg = Ruckig(1, period)
     inp, out = InputParameter(1), OutputParameter(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
     rows = [0.0]
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = [10.0], [a_max], [j_max]
-    _move(otg, inp, out, 1.0, n_or_duration, rows)
+    _move(otg, inp, out, 1.0, duration_s, rows)
     u = np.array(rows)
     u[-1] = 1.0
     return u
