@@ -129,7 +129,9 @@ def test_set_validates_like_the_config(planned):
     c = Cell(*planned)
     assert c.daemon.command("set", {"key": "control.inner.sigma", "value": 0.05})["value"] == 0.05
     with pytest.raises(WeldctlError, match="stability bound"):
-        c.daemon.command("set", {"key": "control.outer.sigma", "value": 0.4})
+        c.daemon.command("set", {"key": "control.outer.sigma", "value": 0.6})
+    with pytest.raises(WeldctlError, match="only while engaging or welding"):
+        c.daemon.command("set", {"key": "control.h_int_des[2]", "value": 20.0})
     with pytest.raises(WeldctlError, match="not tunable"):
         c.daemon.command("set", {"key": "control.mode", "value": 1})
 
@@ -212,3 +214,21 @@ def test_no_kernel_compiles_inside_the_cycle():
     # Helpers called only from other kernels are compiled inside them and keep 0 signatures of their own.
     assert len(before) >= 20 and sum(n >= 1 for n in before.values()) >= 8, before
     assert after == before, {k: (before[k], after[k]) for k in before if after[k] != before[k]}
+
+
+def test_set_press_while_welding_is_slewed_and_bounded(planned):
+    c = Cell(*planned)
+    c.weld_until_welding()
+    d = c.daemon
+    with pytest.raises(WeldctlError, match=r"must be in \(0, 60\) N"):
+        d.command("set", {"key": "control.h_int_des[2]", "value": -15.0})
+    r = d.command("set", {"key": "control.h_int_des[2]", "value": 25.0})
+    assert r["rate_n_s"] == d.cell.control.h_int_rate_n_s
+    seen = []
+    for _ in range(200):
+        c.run()
+        seen.append(float(d.cs.h_int_des[2]))
+    step = d.cell.control.h_int_rate_n_s * d.cell.scheduler.period_s
+    assert np.abs(np.diff(seen)).max() <= step + 1e-9    # slewed, never a step
+    assert seen[-1] == pytest.approx(25.0)
+    assert c.plant.internal_force_n() == pytest.approx(25.0, abs=1.0)

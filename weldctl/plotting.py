@@ -1,4 +1,4 @@
-"""The paper's simulation figures (Figs. 11, 12, 16, 17, 19, 20) from telemetry records."""
+"""The paper's simulation figures (Figs. 9, 11, 12, 16, 17, 18, 19, 20) from telemetry records."""
 
 from __future__ import annotations
 
@@ -51,32 +51,83 @@ def fig12_internal(records, out: Path) -> Path:
     return _save(fig, out / "fig12_internal_force.png")
 
 
-def fig16_no_force_control(records, out: Path) -> Path:
+def _welding(records):
+    """The records of the welding phase (the whole run if it never welded)."""
+    w = [r for r in records if r.get("state") == "welding"]
+    return w or records
+
+
+def fig9_disturbance(records, out: Path) -> Path | None:
+    """The disturbance wrench on the object (world frame) the plant applied; None if the records lack it."""
+    if not all("disturbance" in r for r in records):
+        return None
     t = _arr(records, "t")
-    h = _arr(records, "h_int_true")
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    d = _arr(records, "disturbance")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
     for k, name in enumerate("xyz"):
-        a1.plot(t, h[:, k], label=f"f{name}")
-        a2.plot(t, h[:, 3 + k], label=f"n{name}")
-    a1.set_ylabel("internal force (N)")
-    a2.set_ylabel("internal moment (N m)")
-    a2.set_xlabel("time (s)")
-    a1.legend()
-    a2.legend()
-    fig.suptitle("Fig. 16: internal wrench without force control (calibration error and disturbance)")
+        ax.plot(t, d[:, k], label=f"F{name}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("disturbance force (N, world)")
+    ax.legend()
+    ax.set_title("Fig. 9: disturbance on the workpiece")
+    return _save(fig, out / "fig9_disturbance.png")
+
+
+def fig16_no_force_control(records, out: Path) -> Path:
+    """Per transfer robot, the wrench it exerts on the workpiece (measured, frame m) with no force control."""
+    t = _arr(records, "t")
+    h = _arr(records, "h_meas")
+    fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
+    for i in range(2):
+        for k, name in enumerate("xyz"):
+            axes[0, i].plot(t, h[:, 6 * i + k], label=f"f{name}")
+            axes[1, i].plot(t, h[:, 6 * i + 3 + k], label=f"n{name}")
+        axes[0, i].set_title(f"transfer robot {i + 1}")
+        axes[0, i].set_ylabel("force on the workpiece (N)")
+        axes[1, i].set_ylabel("moment (N m)")
+        axes[1, i].set_xlabel("time (s)")
+        axes[0, i].legend()
+        axes[1, i].legend()
+    fig.suptitle("Fig. 16: each robot's wrench without force control (calibration error and disturbance)")
     return _save(fig, out / "fig16_no_force_control.png")
 
 
 def fig17_constant_vs_adaptive(const, adapt, out: Path) -> Path:
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
-    for ax, recs, name in ((axes[0], const, "constant impedance"), (axes[1], adapt, "adaptive impedance")):
-        t = _arr(recs, "t")
-        ax.plot(t, _arr(recs, "h_int_true")[:, 2] - _arr(recs, "h_int_des")[:, 2])
-        ax.set_title(name)
-        ax.set_xlabel("time (s)")
-    axes[0].set_ylabel("internal force error (N)")
-    fig.suptitle("Fig. 17: constant vs adaptive impedance, same scenario and seed")
+    """Per transfer robot, its measured force along the press against the desired, constant vs adaptive,
+    over the welding phase (the axis scaled to it, not to the engage ramp)."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
+    for col, (recs, name) in enumerate(((const, "constant impedance"), (adapt, "adaptive impedance"))):
+        w = _welding(recs)
+        t = _arr(w, "t")
+        h = _arr(w, "h_meas")
+        des = _arr(w, "h_int_des")[:, 2]
+        for i in range(2):
+            sign = 1.0 if i == 0 else -1.0  # robot 2 pushes the other way along z_m
+            ax = axes[i, col]
+            ax.plot(t, sign * h[:, 6 * i + 2] - des, lw=0.8)
+            ax.set_title(f"{name}, transfer robot {i + 1}")
+            ax.set_ylabel("press force - desired (N)")
+        axes[1, col].set_xlabel("time (s)")
+    fig.suptitle("Fig. 17: press force error per robot while welding, constant vs adaptive")
     return _save(fig, out / "fig17_constant_vs_adaptive.png")
+
+
+def fig18_paths(records, out: Path) -> Path:
+    """The desired end-effector paths of the three robots and the workpiece centre, in the world."""
+    w = _welding(records)
+    tcp = _arr(w, "tcp_pos_plan")
+    obj = _arr(w, "obj_pos_plan")
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    for i, name in enumerate(("transfer 1", "transfer 2", "welder")):
+        ax.plot(tcp[:, i, 0], tcp[:, i, 1], tcp[:, i, 2], label=f"{name} TCP")
+    ax.plot(obj[:, 0], obj[:, 1], obj[:, 2], "k--", label="workpiece centre")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend()
+    ax.set_title("Fig. 18: desired end-effector and workpiece-centre paths")
+    return _save(fig, out / "fig18_paths.png")
 
 
 def fig19_20_deviation(records, out: Path) -> list[Path]:
@@ -111,6 +162,11 @@ def write_telemetry_plots(records, out_dir) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [fig11_object(records, out), fig12_internal(records, out), *fig19_20_deviation(records, out)]
+    if all("tcp_pos_plan" in r and "obj_pos_plan" in r for r in records):
+        paths.append(fig18_paths(records, out))
+    f9 = fig9_disturbance(records, out)
+    if f9 is not None:
+        paths.append(f9)
     return paths
 
 

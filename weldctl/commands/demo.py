@@ -227,10 +227,10 @@ def interruptible(body, args, name: str) -> int:
 def _run(args, state: dict) -> int:
     import numpy as np
 
-    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.config import load_cell
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner
+    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.runtime.ipc import IpcClient
     from weldctl.runtime.telemetry import read_telemetry
     from weldctl.scenario import load_scenario

@@ -62,13 +62,32 @@ def run(args) -> int:
                                                                      "max_torch_error_m")}
                                       for m, r in runs.items()}
     s = main.summary
+    # A run the monitors (or the plant's truth) stopped exits 3 naming it; --control none reports instead.
+    stopped = s.get("stopped_by")
+    status = 3 if stopped else 0
     if args.json:
-        print(json.dumps(s))
-        return 0
+        print(json.dumps(s, default=float))
+        if stopped:
+            print(f"weldctl sim: stopped: {stopped['message']}", file=sys.stderr)
+        return status
+    if stopped:
+        print(f"weldctl sim: STOPPED at cycle {stopped['cycle']} ({stopped['source']}): {stopped['message']}",
+              file=sys.stderr)
+    if "rms_internal_force_error_n" not in s:
+        return status
     print(f"{s['control']} control, scenario {s['scenario']} (seed {s['seed']}): welded {s['duration_s']:.2f} s "
           f"in {s['cycles']} cycles")
+    ident = s.get("identification", {})
+    if ident.get("status") not in (None, "off"):
+        print(f"  engage identified     press {ident['press_stiffness_n_m']:.3g} N/m ({ident['status']}), lag "
+              f"{ident['lag_cycles']} cycles; scheduled crossover {ident['crossover_hz']:.2f} Hz, "
+              f"B {ident['inner_B'][2]:.3g} N s/m")
     print(f"  internal force error  rms {s['rms_internal_force_error_n']:.3f} N, "
-          f"max {s['max_internal_force_error_n']:.3f} N (max internal force {s['max_internal_force_n']:.2f} N)")
+          f"max {s['max_internal_force_error_n']:.3f} N as a vector; press (z) rms "
+          f"{s['rms_internal_force_error_z_n']:.3f} N (max internal force {s['max_internal_force_n']:.2f} N)")
+    print(f"  outer correction      max {s['max_outer_correction_m'] * 1000:.2f} mm")
+    for t in s.get("trips", []) if not stopped else []:
+        print(f"  would have tripped    {t['message']}")
     print(f"  torch error           rms {s['rms_torch_error_m'] * 1000:.3f} mm, "
           f"max {s['max_torch_error_m'] * 1000:.3f} mm")
     print(f"  lockstep {s['wall_time_s']:.2f} s wall, {s['realtime_factor']:.1f}x real time "
@@ -78,4 +97,4 @@ def run(args) -> int:
               f"torch max {c['max_torch_error_m'] * 1000:.3f} mm")
     if args.record:
         print(f"  telemetry: {args.record}")
-    return 0
+    return status

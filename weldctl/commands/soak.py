@@ -71,10 +71,10 @@ def weld_figures(records: list[dict], period_s: float) -> dict:
 
 
 def _run(args, state: dict) -> int:
-    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.config import load_cell
     from weldctl.errors import WeldctlError
     from weldctl.planning.plan import Planner
+    from weldctl.runtime.calibrate_client import calibrate
     from weldctl.runtime.ipc import IpcClient
     from weldctl.runtime.telemetry import read_telemetry
     from weldctl.scenario import load_scenario

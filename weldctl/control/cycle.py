@@ -54,6 +54,22 @@ def loop_gains(cell: Cell, schedule: InnerSchedule | None = None) -> Coordinatio
     return CoordinationGains(outer=g(c.outer, "control.outer"), inner=inner)
 
 
+def press_profile(control, n_samples: int, period_s: float) -> np.ndarray:
+    """The press setpoint (N) at every plan sample: control.h_int_des[2], or control.h_int_profile's steps
+    (from seam fraction `at` on, `force_n`), each change ramped at control.h_int_rate_n_s."""
+    target = np.full(n_samples, float(control.h_int_des[2]))
+    frac = np.arange(n_samples) / max(1, n_samples - 1)
+    for st in control.h_int_profile:
+        target[frac >= st.at] = st.force_n
+    out = np.empty(n_samples)
+    step = control.h_int_rate_n_s * period_s
+    now = target[0]
+    for k in range(n_samples):
+        now += min(max(target[k] - now, -step), step)
+        out[k] = now
+    return out
+
+
 def lowpass_coefficients(corner_hz: float, period_s: float, where: str) -> np.ndarray:
     """(p, g) of the bilinear (Tustin, pre-warped) first-order low-pass y_k = p y_k-1 + g (x_k + x_k-1):
     unit gain at DC, -3 dB at corner_hz, a zero at the Nyquist frequency (where the finite-difference jerk
@@ -221,6 +237,7 @@ class Controller:
         self.h_m_d = feedforward_obj(self.T_obj_world, self.com_m, body.mass_kg, body.inertia_com, self.period_s)
         self.h_m_d += np.array(cell.control.h_ext_des)
         self.h_int_goal = np.array(cell.control.h_int_des)
+        self.press_profile_n = press_profile(cell.control, len(plan.q), self.period_s)
         # Robot 1's grasp compliance, given in its TCP axes, as a diagonal in frame m (the grasp is rigid in m).
         R_tcp_m = self.T_tcp_obj[0, :3, :3]
         C = R_tcp_m @ np.diag(cell.control.grasp_compliance_m_n) @ R_tcp_m.T
@@ -325,6 +342,7 @@ class Controller:
         P[:, K.P_T_OBJ:K.P_T_OBJ + 16] = self.T_obj_world.reshape(n, 16)
         P[:, K.P_T_TORCH:K.P_T_TORCH + 16] = self.T_torch_obj.reshape(n, 16)
         P[:, K.P_HMD:K.P_HMD + 6] = self.h_m_d
+        P[:, K.P_PRESS] = self.press_profile_n
         P[:, K.P_JINV:K.P_JINV + 108] = self.J_inv.transpose(1, 0, 2, 3).reshape(n, 108)
         self._P = P
 
@@ -404,6 +422,17 @@ class Controller:
         """New wrist-sensor models (a calibration loaded while no force loop runs)."""
         self.gravity = tuple(gravity)
 
+    def set_press(self, s: CycleState, force_n: float | None) -> None:
+        """The operator's press setpoint (N) while welding, slewed at control.h_int_rate_n_s from the value now;
+        None goes back to the plan's profile (at the same rate). Real-time safe (a few stores)."""
+        now = float(s.h_int_des[2]) if s._i[K.I_PRESS_OVR] == 0 else float(s._s[K.S_PRESS + 1])
+        if force_n is None:
+            force_n = float(self._P[min(s.k, self.n_samples - 1), K.P_PRESS])
+        s._s[K.S_PRESS] = float(force_n)
+        s._s[K.S_PRESS + 1] = now
+        s._s[K.S_PRESS + 2] = self.cell.control.h_int_rate_n_s * self.period_s
+        s._i[K.I_PRESS_OVR] = 1
+
     def identification(self, s: CycleState) -> dict:
         """What the engage identified and the inner loop's live gains (plain values: status, telemetry)."""
         o = s._s[K.S_ID_OUT:K.S_ID_OUT + 7]
@@ -423,6 +452,7 @@ class Controller:
         sample (the command starts there; the grasp registration, kernels.register_kernel, keeps robot 2's
         offset, so the first cycle commands no jump)."""
         s = CycleState(self.q_plan[0])
+        s._s[K.S_COMPL:K.S_COMPL + 3] = self.grasp_compliance_obj  # until an identification replaces it
         if q_start is not None:
             for at in (K.S_Q_CMD, K.S_Q_TARGET, K.S_QT_PREV, K.S_Q_LAST):
                 s._s[at:at + 18] = q_start

@@ -108,6 +108,7 @@ P_Q = _p.add(18)
 P_T_OBJ = _p.add(16)
 P_T_TORCH = _p.add(16)
 P_HMD = _p.add(6)
+P_PRESS = _p.add(1)         # the press setpoint (N along z_m) at this sample: the profile, rate-limited
 P_JINV = _p.add(108)        # robot i: 36 i, row-major 6x6
 P_COLS = _p.size
 
@@ -163,6 +164,7 @@ S_ID_RING = _s.add(ID_LAGS)      # the inner loop's press correction, newest fir
 S_ID_OUT = _s.add(7)
 ID_K, ID_LAG, ID_EXTRA, ID_FC, ID_Y0, ID_RISE, ID_K_LAT = range(7)
 S_COMPL = _s.add(3)         # robot 1's grasp compliance in frame m (m/N): C's, or from the identified stiffness
+S_PRESS = _s.add(3)         # the operator's press override: target, value now (slewed), rate (N per cycle)
 S_REG = _s.add(3)           # the grasp registration: robot 2's TCP from its plan at the weld's first cycle, frame m
 S_SIZE = _s.size
 LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS, LOOP_X = 0, 6, 12, 18, 24
@@ -170,8 +172,8 @@ LOOP_SIZE = 30
 
 # ---------------------------------------------------------------------------------------- int state I
 (I_PHASE, I_PREV_PHASE, I_K, I_K_SOLVED, I_IK_FAILURES, I_LIMITED, I_CONTACT_OK, I_BLIND, I_FALLBACK,
- I_PRIMED, I_GLIVE, I_ID_STATUS, I_ID_N, I_REG) = range(14)
-I_SIZE = 14
+ I_PRIMED, I_GLIVE, I_ID_STATUS, I_ID_N, I_REG, I_PRESS_OVR) = range(15)
+I_SIZE = 15
 # A registration larger than this (m) is not a grasp error but robots away from the plan: it is not applied.
 REG_MAX_M = 0.01
 
@@ -762,12 +764,20 @@ def update_kernel(C, P, S, I, mode, n_samples):
         u = u * u * (3.0 - 2.0 * u)
         for a in range(6):
             S[S_H_INT_DES + a] = (S[S_H_INT_SAFE + a] - S[S_H_INT_STOP0 + a]) * u + S[S_H_INT_STOP0 + a]
-    elif phase == ENGAGING:
-        for a in range(6):
-            S[S_H_INT_DES + a] = (C[C_H_INT_GOAL + a] - S[S_H_INT_START + a]) * ramp + S[S_H_INT_START + a]
     else:
+        # the press (z_m) follows the plan's profile, or the operator's override slewed at the profile's rate
+        press = P[k, P_PRESS]
+        if I[I_PRESS_OVR] != 0:
+            now, tgt, rate = S[S_PRESS + 1], S[S_PRESS], S[S_PRESS + 2]
+            now += min(max(tgt - now, -rate), rate)
+            S[S_PRESS + 1] = now
+            press = now
         for a in range(6):
-            S[S_H_INT_DES + a] = C[C_H_INT_GOAL + a] * ramp
+            goal = press if a == 2 else C[C_H_INT_GOAL + a]
+            if phase == ENGAGING:
+                S[S_H_INT_DES + a] = (goal - S[S_H_INT_START + a]) * ramp + S[S_H_INT_START + a]
+            else:
+                S[S_H_INT_DES + a] = goal * ramp
     for a in range(6):
         S[S_H_EXT_DES + a] = P[k, P_HMD + a]
     h_int_meas = 0.5 * (S[S_H_MEAS + 2] - S[S_H_MEAS + 8])

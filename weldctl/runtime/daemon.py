@@ -45,6 +45,9 @@ from weldctl.runtime.stats import (
 )
 from weldctl.runtime.telemetry import TELEMETRY_BUFFER_BYTES
 
+# `set` of the press setpoint while welding (N along z_m; Controller.set_press)
+PRESS_KEY = "control.h_int_des[2]"
+
 # Three 6-axis robots: the size of the compiled cycle's joint vectors (weldctl/control/kernels.py).
 N_AXES = 18
 # Which commands each state accepts; anything else is refused with a message naming the state.
@@ -297,7 +300,8 @@ class Daemon:
                 except OSError as exc:
                     raise WeldctlError(f"gravity: loaded, but not saved to {self.gravity_path}: {exc}") from None
         elif cmd == "weld":
-            self.cs = self.ctrl.new_state()
+            # from where the robots are: with the grasp registration the first cycle commands no jump
+            self.cs = self.ctrl.new_state(self.q_cmd.copy())
             self.cs.phase = ENGAGING
             self.state = "engaging"
             self.engage_settle_cycles = 0
@@ -358,6 +362,22 @@ class Daemon:
         return {"recording": path or None,
                 "dropped": 0 if self.telemetry_last is None else self.telemetry_last.dropped}
 
+    def _set_press(self, value) -> dict:
+        """The press setpoint while engaging or welding (N; null: back to the plan's profile), slewed at
+        control.h_int_rate_n_s; refused elsewhere and outside (0, safety.max_internal_force_n)."""
+        if self.state not in ("engaging", "welding"):
+            raise WeldctlError(f"set: {PRESS_KEY} only while engaging or welding (state {self.state})")
+        c, lim = self.cell.control, self.cell.safety.max_internal_force_n
+        if value is not None:
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+                raise WeldctlError(f"set: {PRESS_KEY} = {value!r} must be a number (N) or null")
+            low = -lim if c.tension_clamped else 0.0
+            if not low < value < lim:
+                raise WeldctlError(f"set: {PRESS_KEY} = {value} must be in ({low:g}, {lim:g}) N "
+                                   "(safety.max_internal_force_n; a pulling press needs control.tension_clamped)")
+        self.ctrl.set_press(self.cs, None if value is None else float(value))
+        return {"key": PRESS_KEY, "value": value, "rate_n_s": c.h_int_rate_n_s}
+
     def set_command(self, args: dict) -> dict:
         """Change a tunable gain, validated as the configuration is: `{"key": "control.inner.sigma", "value": x}`."""
         from dataclasses import replace
@@ -366,8 +386,10 @@ class Daemon:
 
         key, value = args.get("key"), args.get("value")
         loops = {"control.outer.sigma": "outer", "control.inner.sigma": "inner"}
+        if key == PRESS_KEY:
+            return self._set_press(value)
         if key not in loops:
-            raise WeldctlError(f"set: key {key!r} is not tunable (tunable: {', '.join(loops)})")
+            raise WeldctlError(f"set: key {key!r} is not tunable (tunable: {', '.join((*loops, PRESS_KEY))})")
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise WeldctlError(f"set: {key} = {value!r} must be a number")
         c = self.cell.control

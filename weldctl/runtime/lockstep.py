@@ -135,6 +135,7 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
         q_cmd = ctrl.step(state, inp)
         compute_us = (time.perf_counter_ns() - c0) / 1000.0
         rec.add(t, state, ctrl, plant, inp, compute_us)
+        rec.disturbance[rec.n - 1] = disturbance(t)
         # As a CSP drive: the target ramps from the last one over the interpolation period.
         plant.step(t, q_cmd, period, ramp_from=q_prev)
         q_prev[:] = q_cmd
@@ -248,6 +249,7 @@ class Recorder:
         self._scalars = np.zeros((n, 4))  # t, theta, contact_force_n, compute_us
         self.phase = np.zeros(n, dtype=np.int8)
         self.k = np.zeros(n, dtype=np.int64)
+        self.disturbance = np.zeros((n, 6))  # the world wrench the plant applied on the object (Fig. 9)
 
     def add(self, t, s, ctrl: Controller, plant: CellPlant, inp: CycleInputs, compute_us: float) -> None:
         i, out, k = self.n, s.coord.out, s.k
@@ -288,6 +290,7 @@ class Recorder:
                 cols[key] = rows[:, sl[key]]
         sc = self._scalars[:n]
         torch = rows[:, sl["tcp_pos_actual"]][:, 6:9] - rows[:, sl["_seam_point"]]
+        cols["disturbance"] = self.disturbance[:n]
         cols["outer_correction"] = cols["obj_err"]  # the outer loop's correction (m, rad), issue-facing name
         cols.update({"t": sc[:, 0], "theta": sc[:, 1], "torch_err_m": np.sqrt(np.sum(torch * torch, axis=1)),
                      "contact_force_n": sc[:, 2], "compute_us": sc[:, 3]})
@@ -349,4 +352,13 @@ def summarise(records: list[dict], mode: str, period_s: float, h_int_goal: float
     }
     # the renamed figures keep their old spelling too: z is the press, the one figure there used to be
     out["max_internal_force_error_z_n"] = float(np.abs(err[:, 2]).max())
+    press_des, press_true = hd[:, 2], h[:, 2]
+    if press_des.max() - press_des.min() > 1.0:
+        # a profile: the tracking error, and the lag as the shift of the desired press that fits the true best
+        shifts = range(0, min(len(weld) // 4, int(round(0.5 / period_s))) + 1)
+        rms = [float(np.sqrt(np.mean((press_true[d:] - press_des[:len(press_des) - d]) ** 2))) for d in shifts]
+        best = int(np.argmin(rms))
+        out["press_tracking"] = {"rms_n": float(np.sqrt(np.mean((press_true - press_des) ** 2))),
+                                 "max_n": float(np.abs(press_true - press_des).max()),
+                                 "lag_s": best * period_s, "rms_after_lag_n": rms[best]}
     return out
