@@ -33,15 +33,15 @@ def test_shipped_cell_loads_with_the_papers_values():
     assert [r.role for r in cell.robots] == ["transfer", "transfer", "welder"]
     assert cell.workpiece.lower_radius_m == 0.051 and cell.workpiece.upper_radius_m == 0.0445
     assert cell.control.outer.M == (1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
-    # the outer loop departs from the paper (a spring, no integral, B 200: config/cell.toml says why); the inner
+    # the outer loop departs from the paper (a spring, no integral, B 400: config/cell.toml says why); the inner
     # loop's M, B are the paper's, used only with control.schedule.enabled = false
-    assert cell.control.outer.B == (200.0, 200.0, 200.0, 0.0, 0.0, 0.0)
-    assert cell.control.outer.K == (200.0, 200.0, 200.0, 0.0, 0.0, 0.0)
+    assert cell.control.outer.B == (400.0, 400.0, 400.0, 0.0, 0.0, 0.0)
+    assert cell.control.outer.K == (400.0, 400.0, 400.0, 0.0, 0.0, 0.0)
     assert cell.control.inner.B == (90.0, 90.0, 90.0, 0.0, 0.0, 0.0)
     assert cell.control.outer.sigma == 0.0 and cell.control.lambda_s == 0.005
     assert cell.control.schedule.enabled
     assert cell.control.h_int_des == (0.0, 0.0, 15.0, 0.0, 0.0, 0.0)
-    assert math.isclose(cell.control.outer.sigma_bound(0.005), 0.005 * 200 / (1 + 0.005 * 200))
+    assert math.isclose(cell.control.outer.sigma_bound(0.005), 0.005 * 400 / (1 + 0.005 * 400))
     assert all(cell.urdf_path(r).is_file() for r in cell.robots)
 
 
@@ -73,7 +73,7 @@ BROKEN = [
      "workpiece.lower_length_m = 0.12 must be above 2 max|x| of the seam = 0.227"),
     ("lower_radius_m = 0.051", "lower_radius_m = 0.04", "or equal to it (r <= R"),
     ("density_kg_m3 = 1000.0", "density_kg_m3 = nan", "workpiece.density_kg_m3 = nan must be finite"),
-    ("sigma = 0.0\n", "sigma = 0.6\n", "control.outer.sigma = 0.6 must be below 0.5 (stability bound"),
+    ("sigma = 0.0\n", "sigma = 0.7\n", "control.outer.sigma = 0.7 must be below 0.667 (stability bound"),
     ("h_int_des = [0.0, 0.0, 15.0, 0.0, 0.0, 0.0]", "h_int_des = [0.0, 0.0, -15.0, 0.0, 0.0, 0.0]",
      "control.h_int_des[2] = -15.0 must be above 0 N: a zero or pulling press separates"),
     ("B = [90.0, 90.0, 90.0, 0.0, 0.0, 0.0]", "B = [90.0, 0.0, 90.0, 0.0, 0.0, 0.0]",

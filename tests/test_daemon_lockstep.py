@@ -129,7 +129,7 @@ def test_set_validates_like_the_config(planned):
     c = Cell(*planned)
     assert c.daemon.command("set", {"key": "control.inner.sigma", "value": 0.05})["value"] == 0.05
     with pytest.raises(WeldctlError, match="stability bound"):
-        c.daemon.command("set", {"key": "control.outer.sigma", "value": 0.6})
+        c.daemon.command("set", {"key": "control.outer.sigma", "value": 0.7})
     with pytest.raises(WeldctlError, match="only while engaging or welding"):
         c.daemon.command("set", {"key": "control.h_int_des[2]", "value": 20.0})
     with pytest.raises(WeldctlError, match="not tunable"):

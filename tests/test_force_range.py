@@ -91,7 +91,8 @@ def test_identification_recovers_the_chain_stiffness(plan):
 
 
 def test_a_chain_stiffer_than_the_range_is_refused_naming_it(plan):
-    sc = load_scenario("paper", overrides={"control": {"schedule": {"stiffness_max_n_m": 5e3}}})
+    sc = load_scenario("paper", overrides={"control": {"schedule": {"stiffness_max_n_m": 5e3}},
+                                           "plant": {"wrist_stiffness": [1e5] * 3 + [200.0] * 3}})
     s = _run(plan, sc).summary
     assert s["stopped_by"]["source"] == "identification"
     assert "identified press stiffness" in s["stopped_by"]["message"]

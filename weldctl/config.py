@@ -281,7 +281,7 @@ class Schedule:
     crossover_max_hz: float = num(0.1, 100.0, default=8.0, unit="Hz", help="the schedule never goes faster")
     crossover_min_hz: float = num(0.01, 50.0, default=0.5, unit="Hz",
                                   help="slower than this the loops cannot hold the press: no safe gains")
-    mass_ratio: float = num(0.5, 100.0, default=4.0, help="the admittance pole B/M over the crossover")
+    mass_ratio: float = num(0.5, 100.0, default=8.0, help="the admittance pole B/M over the crossover")
     integral_ratio: float = num(0.0, 2.0, default=0.25, help="the adaptive integral gain sigma/T over the crossover")
     extra_delay_cycles: int = num(0, 7, default=0, help="force-reading delay beyond the drive's one-period latch")
     stiffness_min_n_m: float = num(10.0, 1e9, default=1e3, unit="N/m", help="softest press chain accepted")

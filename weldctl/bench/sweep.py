@@ -143,7 +143,9 @@ def run(args) -> int:
         row = run_point(p, plan, base)
         rows.append(row)
         if not args.json:
-            a, c = row["adaptive"], row["constant"]
+            a, c = ({k: (float("nan") if v is None else v) for k, v in row[m].items()}
+                    for m in ("adaptive", "constant"))
+            a["lag_cycles"] = int(a["lag_cycles"]) if a["lag_cycles"] == a["lag_cycles"] else -1
             osc = max(a["oscillation_n"], c["oscillation_n"])
             print(f"{row['point']:34} {a['rms_force_vector_n']:8.4f} / {a['max_force_vector_n']:7.3f}  "
                   f"{c['rms_force_vector_n']:8.4f} / {c['max_force_vector_n']:7.3f}  "

@@ -95,9 +95,12 @@ def admittance_tf(gains: AxisGains, period_s: float) -> tuple[np.ndarray, np.nda
         raise ValueError("admittance_tf: B must be > 0 (a rigid axis has no loop)")
     a = math.exp(-T * B / M) if M > 0.0 else 0.0
     g = (1.0 - a) / B
-    num = g * T * np.array([1.0, -(1.0 - sigma)])
     inner = np.convolve([1.0, -1.0], [1.0, -a])
     inner = inner + np.array([0.0, g * K * T, 0.0])
+    if sigma == 0.0:
+        # no integral: its (1 - z^-1) cancels, and a cancelled pole on the unit circle is no instability
+        return g * T * np.array([1.0]), inner
+    num = g * T * np.array([1.0, -(1.0 - sigma)])
     den = np.convolve([1.0, -1.0], inner)
     return num, den
 
