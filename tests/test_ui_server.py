@@ -140,16 +140,18 @@ def test_commands_need_the_token_and_are_logged_with_the_address(sock_path, capl
     assert any('command set {"key":"control.inner.sigma","value":0.2} from 127.0.0.1: ok' in m for m in lines)
 
 
-def test_a_refusal_carries_the_daemons_own_reason(sock_path):
+def test_a_refusal_carries_the_daemons_own_reason(sock_path, cell):
     daemon = ScriptedDaemon(sock_path)
 
     async def go():
-        server = UiServer(sock_path, TOKEN)
+        server = UiServer(sock_path, TOKEN, cell)
         c = await _client(server)
         try:
             r = await c.post("/api/command", json={"cmd": "weld", "args": {}}, headers={TOKEN_HEADER: TOKEN})
             assert r.status == 409 and (await r.json())["error"] == "weld refused in state disabled"
             assert server.events[-1]["message"] == "weld refused in state disabled"
+            r = await c.post("/api/command", json={"cmd": "calibrate"}, headers={TOKEN_HEADER: TOKEN})
+            assert r.status == 409 and "calibrate refused in state disabled" in (await r.json())["error"]
         finally:
             await c.close()
 
@@ -196,6 +198,7 @@ def test_one_poll_loop_for_many_browsers_pushed_at_20_hz(sock_path, cell):
             rate_five = (daemon.requests - r1) / dt
             assert min(counts) / dt >= 10.0, counts
             assert abs(rate_five - rate_none) < 0.25 * rate_none, (rate_none, rate_five)
+            assert daemon.server.n_clients == 1  # one connection to the daemon, five browsers
             assert last["daemon"] == "up" and last["ui"]["browsers"] == 5
             assert last["status"]["h_ext_n"][2] is None  # NaN reaches the page as null, valid JSON
             q = np.array([v for rb in last["status"]["robots"] for v in rb["q_fb_rad"]])
