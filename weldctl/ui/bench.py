@@ -1,8 +1,9 @@
-"""What watching costs the daemon: `weldctl demo` welds with nothing attached, then the same weld with `weldctl ui`,
-five WebSocket clients and one Chromium page attached, and the daemon's own `stats` of both side by side.
+"""What watching costs the daemon: the same weld (enable, approach, weld, release) on a fresh simulated cell with
+nothing attached, then with `weldctl ui`, five WebSocket clients and one Chromium page attached, and the
+daemon's own `stats` of both side by side.
 
-Run: `python3 -m weldctl.ui.bench [--pairs N] [--no-browser]`. Prints one JSON object per weld, then a table.
-Chromium (via Playwright) is optional: without it the attached runs have the UI and the five clients only.
+Run: `python3 -m weldctl.ui.bench [--pairs N] [--no-browser]`: one JSON line per weld, then a table. Chromium (via
+Playwright) is optional: without it the attached welds have the UI and the five clients only.
 """
 
 from __future__ import annotations
@@ -13,32 +14,37 @@ import contextlib
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+from weldctl.ui.rig import cell_on_loopback, renice_browser, ui_process
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 LAUNCH_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync"]
 WS_CLIENTS = 5
+STATE_TIMEOUT_S = 150.0
 
 
 def _cpu_s(pids) -> float:
     total = 0
     for pid in pids:
-        with contextlib.suppress(OSError, IndexError):
+        with contextlib.suppress(OSError, IndexError, ValueError):
             fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
             total += int(fields[11]) + int(fields[12])
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def _descendants(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout.split()
-    kids = [int(x) for x in out]
-    return kids + [g for k in kids for g in _descendants(k)]
+def _browser_pids() -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        with contextlib.suppress(OSError, ValueError):
+            if b"chromium" in (d / "cmdline").read_bytes() or b"playwright" in (d / "cmdline").read_bytes():
+                out.append(int(d.name))
+    return out
 
 
 class _Clients(threading.Thread):
@@ -74,71 +80,76 @@ class _Clients(threading.Thread):
         self.join(timeout=5)
 
 
+def _weld(client, idle) -> list[str]:
+    """enable, approach, weld, release over the daemon's socket (as `weldctl demo` does after calibrate-ft)."""
+    from weldctl.errors import WeldctlError
+
+    def wait_for(states):
+        deadline = time.monotonic() + STATE_TIMEOUT_S
+        while time.monotonic() < deadline:
+            st = client.call("status")
+            if st["state"] in states:
+                return st
+            if st["state"] == "fault":
+                raise WeldctlError(f"fault: {st['fault']['message']}")
+            idle(0.2)
+        raise WeldctlError(f"still {st['state']} after {STATE_TIMEOUT_S:g} s")
+
+    client.call("enable")
+    wait_for({"enabled"})
+    client.call("approach")
+    wait_for({"ready"})
+    client.call("weld")
+    wait_for({"welding"})
+    wait_for({"releasing"})
+    wait_for({"ready"})
+
+
 def run_weld(work: Path, attach: bool, browser: bool) -> dict:
-    """One `weldctl demo` into `work`; attach: the UI, the clients (and Chromium) from the daemon's start."""
-    log = open(work / "demo.stderr", "wb")
-    demo = subprocess.Popen([sys.executable, "-m", "weldctl.cli", "demo", "--json", "--keep", str(work)],
-                            stdout=subprocess.PIPE, stderr=log, text=True)
-    ui = clients = pw = page = None
-    extra = {}
-    try:
+    from weldctl.errors import WeldctlError
+    from weldctl.runtime.ipc import IpcClient
+
+    row = {"attached": attach}
+    with contextlib.ExitStack() as stack:
+        sock, cell_path = stack.enter_context(cell_on_loopback(work))
+        idle = time.sleep
         if attach:
-            sock = work / "weldctl.sock"
-            while not sock.exists():
-                if demo.poll() is not None:
-                    break
-                time.sleep(0.2)
-            ui = subprocess.Popen([sys.executable, "-m", "weldctl.cli", "ui", "--socket", str(sock), "--port", "0",
-                                   "--config", str(work / "cell.toml")], stdout=subprocess.PIPE,
-                                  stderr=open(work / "ui.log", "wb"), text=True)
-            line = ui.stdout.readline()
-            url = line.split()[3]
+            url = stack.enter_context(ui_process(sock, cell_path, work / "ui.token", work / "ui.log"))
+            ui_pid = ui_process.last.pid
             clients = _Clients(url)
             clients.start()
+            stack.callback(clients.stop)
             if browser:
                 from playwright.sync_api import sync_playwright
 
-                pw = sync_playwright().start()
+                pw = stack.enter_context(sync_playwright())
                 b = pw.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+                stack.callback(b.close)
+                renice_browser(os.getpid(), 10)
                 page = b.new_page(viewport={"width": 1500, "height": 1250})
                 page.goto(url)
-            cpu0 = _cpu_s([ui.pid]), _cpu_s(_descendants(os.getpid()) if browser else [])
-            t0 = time.monotonic()
-        while demo.poll() is None:
-            if page is not None:
-                page.wait_for_timeout(500)
-            else:
-                time.sleep(0.5)
+                idle = lambda s: page.wait_for_timeout(1000 * s)  # keeps the page served while waiting
+            cpu0, bcpu0, t0 = _cpu_s([ui_pid]), _cpu_s(_browser_pids()), time.monotonic()
+        with IpcClient(sock, timeout_s=5.0) as client:
+            try:
+                _weld(client, idle)
+                row["completed"] = True
+            except WeldctlError as exc:
+                row["completed"] = False
+                row["failure"] = str(exc)
+            stats = client.call("stats")
         if attach:
             dt = time.monotonic() - t0
-            extra = {"ui_cpu_fraction": (_cpu_s([ui.pid]) - cpu0[0]) / dt,
-                     "ws_messages_per_s": [round(c / dt, 1) for c in clients.counts]}
+            row["ui_cpu_fraction"] = round((_cpu_s([ui_pid]) - cpu0) / dt, 3)
+            row["ws_messages_per_s"] = [round(c / dt, 1) for c in clients.counts]
             if browser:
-                chrome = [p for p in _descendants(os.getpid()) if p not in (ui.pid, demo.pid)]
-                extra["browser_and_driver_cpu_fraction"] = (_cpu_s(chrome) - cpu0[1]) / dt
-    finally:
-        if pw is not None:
-            with contextlib.suppress(Exception):
-                pw.stop()
-        if clients is not None:
-            clients.stop()
-        if ui is not None:
-            ui.terminate()
-            ui.wait(timeout=10)
-        if demo.poll() is None:
-            demo.terminate()
-            demo.wait(timeout=30)
-        log.close()
-    out = demo.stdout.read().strip().splitlines()
-    s = json.loads(out[-1]) if out else {}
-    keys = ("completed", "cycles", "overruns", "compute_us_p50", "compute_us_p99", "compute_us_p999",
-            "compute_us_max", "lateness_us_p50", "lateness_us_p99", "lateness_us_max", "ipc_max_us",
-            "max_internal_force_error_n", "rms_internal_force_error_n")
-    row = {"attached": attach, **{k: s.get(k) for k in keys}, **extra}
-    if "stages_us" in s:
-        row["publish_us"] = s["stages_us"]["publish"]
-    if not s.get("completed"):
-        row["failure"] = (work / "demo.stderr").read_text()[-600:]
+                row["browser_cpu_fraction"] = round((_cpu_s(_browser_pids()) - bcpu0) / dt, 3)
+    c, lat = stats["compute"], stats["lateness"]
+    row.update({"cycles": stats["cycles"], "overruns": stats["overruns"],
+                "compute_us": {k: round(c[f"{k}_us"], 1) for k in ("p50", "p99", "p999", "max")},
+                "lateness_us": {k: round(lat[f"{k}_us"], 1) for k in ("p50", "p99", "p999", "max")},
+                "publish_us": {k: round(stats["stages"]["publish"][f"{k}_us"], 1) for k in ("p50", "p99", "max")},
+                "ipc_max_us": round(stats["ipc_max_us"], 1)})
     return row
 
 
@@ -164,14 +175,13 @@ def main(argv=None) -> int:
                 shutil.rmtree(work, ignore_errors=True)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print(f"{'attached':>9} {'done':>5} {'overruns':>8} {'compute p50/p99/max us':>24} {'lateness p99/max us':>20} "
-          f"{'ipc max us':>10} {'publish p50/p99 us':>18}")
+    print(f"{'attached':>8} {'done':>5} {'overruns':>8} {'compute p50/p99/max us':>24} {'lateness p99/max us':>20} "
+          f"{'publish p50/p99 us':>18} {'ipc max us':>10}")
     for r in rows:
-        pub = r.get("publish_us") or {}
-        print(f"{str(r['attached']):>9} {str(r['completed']):>5} {r['overruns']!s:>8} "
-              f"{r['compute_us_p50']!s:>7}/{r['compute_us_p99']!s}/{r['compute_us_max']!s} "
-              f"{r['lateness_us_p99']!s:>9}/{r['lateness_us_max']!s} {r['ipc_max_us']!s:>10} "
-              f"{pub.get('p50')!s}/{pub.get('p99')!s}")
+        c, lat, pub = r["compute_us"], r["lateness_us"], r["publish_us"]
+        print(f"{r['attached']!s:>8} {r['completed']!s:>5} {r['overruns']:>8} "
+              f"{c['p50']:>8}/{c['p99']}/{c['max']:<9} {lat['p99']:>9}/{lat['max']:<9} "
+              f"{pub['p50']:>9}/{pub['p99']:<8} {r['ipc_max_us']:>10}")
     return 0
 
 
