@@ -650,7 +650,10 @@ def _service_loop(stdin, stdout) -> int:
             elif kind == CLOSE:
                 fh = files.pop(fid, None)
                 if fh is not None:
-                    fh.close()
+                    try:
+                        fh.close()  # an MCAP file writes its summary here
+                    except (OSError, ValueError) as exc:
+                        reply(fid, "error", f"close failed: {exc}")
                 reply(fid, "closed")
     for fh in files.values():
         fh.close()

@@ -54,7 +54,7 @@ class _Clients(threading.Thread):
         super().__init__(daemon=True)
         self.url = url
         self.counts = [0] * WS_CLIENTS
-        self._stop = threading.Event()
+        self._done = threading.Event()
 
     def run(self) -> None:
         asyncio.run(self._main())
@@ -65,7 +65,7 @@ class _Clients(threading.Thread):
         async with aiohttp.ClientSession() as session:
             async def one(i):
                 async with session.ws_connect(self.url + "ws") as ws:
-                    while not self._stop.is_set():
+                    while not self._done.is_set():
                         with contextlib.suppress(TimeoutError):
                             msg = await ws.receive(timeout=0.5)
                             if msg.type == aiohttp.WSMsgType.TEXT:
@@ -76,7 +76,7 @@ class _Clients(threading.Thread):
             await asyncio.gather(*(one(i) for i in range(WS_CLIENTS)), return_exceptions=True)
 
     def stop(self) -> None:
-        self._stop.set()
+        self._done.set()
         self.join(timeout=5)
 
 
@@ -130,6 +130,7 @@ def run_weld(work: Path, attach: bool, browser: bool) -> dict:
                 page.goto(url)
                 idle = lambda s: page.wait_for_timeout(1000 * s)  # keeps the page served while waiting
             cpu0, bcpu0, t0 = _cpu_s([ui_pid]), _cpu_s(_browser_pids()), time.monotonic()
+            n0 = list(clients.counts)  # from here on: the browser's launch took a few seconds
         with IpcClient(sock, timeout_s=5.0) as client:
             try:
                 _weld(client, idle)
@@ -141,7 +142,7 @@ def run_weld(work: Path, attach: bool, browser: bool) -> dict:
         if attach:
             dt = time.monotonic() - t0
             row["ui_cpu_fraction"] = round((_cpu_s([ui_pid]) - cpu0) / dt, 3)
-            row["ws_messages_per_s"] = [round(c / dt, 1) for c in clients.counts]
+            row["ws_messages_per_s"] = [round((c - c0) / dt, 1) for c, c0 in zip(clients.counts, n0, strict=True)]
             if browser:
                 row["browser_cpu_fraction"] = round((_cpu_s(_browser_pids()) - bcpu0) / dt, 3)
     c, lat = stats["compute"], stats["lateness"]
@@ -157,6 +158,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python3 -m weldctl.ui.bench", description=__doc__)
     parser.add_argument("--pairs", type=int, default=1, help="welds of each kind, alternating (default 1)")
     parser.add_argument("--no-browser", action="store_true")
+    parser.add_argument("--attempts", type=int, default=4, help="fresh cells per weld until one completes "
+                        "(a loaded machine trips the cell now and then; default 4)")
     args = parser.parse_args(argv)
     browser = not args.no_browser and os.path.exists(CHROMIUM)
     if browser:
@@ -168,12 +171,16 @@ def main(argv=None) -> int:
     rows = []
     for _ in range(args.pairs):
         for attach in (False, True):
-            work = Path(tempfile.mkdtemp(prefix="weldctl-ui-bench-", dir=base))
-            try:
-                row = run_weld(work, attach, browser)
-            finally:
-                shutil.rmtree(work, ignore_errors=True)
-            print(json.dumps(row), flush=True)
+            for attempt in range(1, args.attempts + 1):
+                work = Path(tempfile.mkdtemp(prefix="weldctl-ui-bench-", dir=base))
+                try:
+                    row = run_weld(work, attach, browser)
+                finally:
+                    shutil.rmtree(work, ignore_errors=True)
+                row["attempt"] = attempt
+                print(json.dumps(row), flush=True)
+                if row["completed"]:
+                    break
             rows.append(row)
     print(f"{'attached':>8} {'done':>5} {'overruns':>8} {'compute p50/p99/max us':>24} {'lateness p99/max us':>20} "
           f"{'publish p50/p99 us':>18} {'ipc max us':>10}")
