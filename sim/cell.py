@@ -778,7 +778,7 @@ def build_sim_cell(scenario: Scenario, plan_dir: str | Path | None = None, **kwa
     """Plan (or load `plan_dir`), place robot 2 on its TRUE base like the lockstep run, build the SimCell.
     Not RT-safe (planning takes about a second)."""
     from weldctl.planning.plan import Plan, Planner
-    from weldctl.runtime.lockstep import robot2_start_on_true_base
+    from weldctl.sim.lockstep import robot2_start_on_true_base
 
     planner = Planner(scenario.cell)
     plan = Plan.load(plan_dir) if plan_dir is not None else planner.plan(optimise=False)

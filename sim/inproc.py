@@ -187,7 +187,7 @@ def lockstep_rig(scenario, planner, plan, seed: int = 1):
     scenario's calibration error loads the workpiece) and the sensors calibrated: (daemon, plant, servos,
     sensors). Used by the lockstep daemon tests and `weldctl bench cycle`."""
     from weldctl.runtime.daemon import Daemon
-    from weldctl.runtime.lockstep import robot2_start_on_true_base
+    from weldctl.sim.lockstep import robot2_start_on_true_base
 
     from .calibration import simulate_calibration
     from .plant import PlantScenario

@@ -7,8 +7,8 @@ import pytest
 
 from weldctl.control.loop_model import AxisGains, LoopTiming, ScheduleShape, best_crossover, margins
 from weldctl.planning.plan import Planner
-from weldctl.runtime.lockstep import run_lockstep
 from weldctl.scenario import load_scenario
+from weldctl.sim.lockstep import run_lockstep
 
 
 # ------------------------------------------------------------------ the discrete-time loop model

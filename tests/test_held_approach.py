@@ -6,8 +6,8 @@ import pytest
 from test_daemon_lockstep import planned  # noqa: F401  (fixture)
 
 from weldctl.planning.moves import held_move, held_relation, is_held, joint_move
-from weldctl.runtime.lockstep import robot2_start_on_true_base
 from weldctl.sim.inproc import lockstep_daemon_cycle
+from weldctl.sim.lockstep import robot2_start_on_true_base
 
 
 def displaced_start(scenario, planner, plan, dp=(0.04, -0.03, 0.06), rz=0.15):

@@ -26,9 +26,9 @@ from test_daemon_lockstep import planned  # noqa: F401  (fixture)
 
 from weldctl.runtime.daemon import Daemon
 from weldctl.runtime.ipc import FRAME_HEADER, IpcServer, encode_frame
-from weldctl.runtime.lockstep import robot2_start_on_true_base
 from weldctl.sim.calibration import simulate_calibration
 from weldctl.sim.inproc import PlantForceSensor, PlantServoGroup, lockstep_daemon_cycle
+from weldctl.sim.lockstep import robot2_start_on_true_base
 from weldctl.sim.plant import CellPlant, PlantScenario
 
 COMMANDS = ("status", "stats", "enable", "disable", "approach", "weld", "stop", "reset", "record", "set")

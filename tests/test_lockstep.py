@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from weldctl.planning.plan import Planner
-from weldctl.runtime.lockstep import WALL_CLOCK_KEYS, run_lockstep, write_telemetry
 from weldctl.runtime.telemetry import read_telemetry
 from weldctl.scenario import load_scenario
+from weldctl.sim.lockstep import WALL_CLOCK_KEYS, run_lockstep, write_telemetry
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def test_the_commanded_joints_keep_the_robots_own_jerk_limit(runs, mode):
 def test_at_the_robots_own_jerk_limit_the_weld_is_unchanged(planned, runs, monkeypatch):
     """With the interpolator at jerk factor 1 the weld passes through it (no axis limited while welding),
     the command is within jerk_max through engage, weld and release, and the figures stay."""
-    import weldctl.runtime.lockstep as lockstep
+    import weldctl.sim.lockstep as lockstep
     from weldctl.control.cycle import WELDING, Controller
 
     limited = []

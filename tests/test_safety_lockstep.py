@@ -19,11 +19,11 @@ import pytest
 
 from weldctl.planning.plan import Planner
 from weldctl.runtime.daemon import Daemon
-from weldctl.runtime.lockstep import robot2_start_on_true_base
 from weldctl.scenario import load_scenario
 from weldctl.sim.calibration import simulate_calibration
 from weldctl.sim.dio import SimDigitalInputs
 from weldctl.sim.inproc import PlantForceSensor, PlantServoGroup, lockstep_daemon_cycle
+from weldctl.sim.lockstep import robot2_start_on_true_base
 from weldctl.sim.plant import CellPlant, PlantScenario, true_base_world
 
 FIGURES: dict[str, dict] = {}

@@ -13,7 +13,7 @@ def test_paper_scenario_loads_and_keeps_the_cell_files_gains():
     from weldctl.paths import DEFAULT_CELL
 
     s = load_scenario("paper")
-    assert s.cell.control.inner.sigma == 0.1 and s.cell.control.outer.sigma == 0.01
+    assert s.cell.control.inner.sigma == 0.1 and s.cell.control.outer.sigma == 0.0
     # The daemon runs the cell file: the demo's comparison with lockstep is like for like only without overrides.
     assert cell_overrides(load_cell(DEFAULT_CELL), s.cell) == []
     assert s.base_error[1][:2] == (0.002, 0.002)

@@ -106,8 +106,8 @@ def _groups(cell):
 
 def _expected_q0(cell):
     from weldctl.planning.plan import Planner
-    from weldctl.runtime.lockstep import robot2_start_on_true_base
     from weldctl.scenario import load_scenario
+    from weldctl.sim.lockstep import robot2_start_on_true_base
 
     scenario = load_scenario("paper", cell.source)
     planner = Planner(scenario.cell)

@@ -4,8 +4,8 @@ no force accuracy (so what `weldctl demo` loses beyond this is wall-clock timing
 import pytest
 
 from weldctl.planning.plan import Planner
-from weldctl.runtime.lockstep import run_lockstep
 from weldctl.scenario import load_scenario
+from weldctl.sim.lockstep import run_lockstep
 from weldctl.sim.socket_lockstep import run_socket_lockstep
 
 

@@ -6,9 +6,9 @@ import pytest
 
 from weldctl.planning.plan import Planner
 from weldctl.runtime.daemon import Daemon
-from weldctl.runtime.lockstep import robot2_start_on_true_base
 from weldctl.scenario import load_scenario
 from weldctl.sim.calibration import simulate_calibration
+from weldctl.sim.lockstep import robot2_start_on_true_base
 from weldctl.sim.plant import CellPlant, PlantScenario
 from weldctl.sim.transport_lockstep import TransportCell
 

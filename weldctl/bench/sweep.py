@@ -19,8 +19,8 @@ import numpy as np
 from weldctl.config import load_cell
 from weldctl.paths import DEFAULT_CELL
 from weldctl.planning.plan import Planner
-from weldctl.runtime.lockstep import run_lockstep
 from weldctl.scenario import Scenario, load_scenario
+from weldctl.sim.lockstep import run_lockstep
 
 # The paper scenario's disturbances end at 26 s of the weld; after them only the calibration error (which turns
 # with the workpiece at ~0.03 Hz) and noise remain, so energy above OSC_BAND_HZ there is the loop's own ringing.
@@ -151,7 +151,7 @@ def run(args) -> int:
                   f"{c['rms_force_vector_n']:8.4f} / {c['max_force_vector_n']:7.3f}  "
                   f"{row['adaptive_over_constant']:5.2f} "
                   f"{osc:6.3f} {a['max_torch_error_mm']:8.3f} {a['identified_n_m']:9.3g} {a['lag_cycles']:3d} "
-                  f"{a['crossover_hz']:5.2f} {a['B_press']:8.3g}  {a['stopped_by'] or ''}", flush=True)
+                  f"{a['crossover_hz']:5.2f} {a['B_press']:8.3g}  {row['adaptive']['stopped_by'] or ''}", flush=True)
     if args.json:
         json.dump(rows, sys.stdout, default=float)
         print()

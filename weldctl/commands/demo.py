@@ -365,7 +365,7 @@ def _run(args, state: dict) -> int:
         err = h[:, 2] - goal
         truth = weld_truth(work / "truth.npz", weld, scenario.cell, goal)
         say("demo: the same weld in lockstep, for comparison")
-        from weldctl.runtime.lockstep import run_lockstep
+        from weldctl.sim.lockstep import run_lockstep
 
         ls = run_lockstep(scenario, plan=plan).summary
         c, lat = stats["compute"], stats["lateness"]

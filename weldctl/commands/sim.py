@@ -23,8 +23,8 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from weldctl.planning.plan import Planner
-    from weldctl.runtime.lockstep import run_lockstep, write_telemetry
     from weldctl.scenario import load_scenario
+    from weldctl.sim.lockstep import run_lockstep, write_telemetry
 
     scenario = load_scenario(args.scenario, args.config, control_mode=args.control, seed=args.seed)
     planner = Planner(scenario.cell)

@@ -453,6 +453,7 @@ class Controller:
         offset, so the first cycle commands no jump)."""
         s = CycleState(self.q_plan[0])
         s._s[K.S_COMPL:K.S_COMPL + 3] = self.grasp_compliance_obj  # until an identification replaces it
+        s._s[K.S_REG_T:K.S_REG_T + 16] = self.T_tcp_obj[1].reshape(-1)  # until the grasp is registered
         if q_start is not None:
             for at in (K.S_Q_CMD, K.S_Q_TARGET, K.S_QT_PREV, K.S_Q_LAST):
                 s._s[at:at + 18] = q_start

@@ -84,6 +84,8 @@ C_T_OBJ_TCP1 = _c.add(16)
 C_WF = _c.add(2)            # the wrench filter (one bilinear first-order stage): pole p, input gain g
 C_DF = _c.add(2)            # the grasp-deflection filter (two such stages in cascade): p, g
 ID_LAGS = 8                 # the identification's lag search: 0..ID_LAGS-1 cycles
+COMPL_BLEND_S = 0.5         # the identified grasp compliance replaces the configured one over this time (s)
+B_SLEW = 0.2                # the scheduled damping changes by at most 20 % a cycle (kernels._b_slew)
 C_ID = _c.add(13)           # the identification's switches and bounds (CID_*)
 C_ID_WC = _c.add(ID_LAGS)   # the scheduled crossover (rad/s) per extra delay
 C_SIZE = _c.size
@@ -164,8 +166,11 @@ S_ID_RING = _s.add(ID_LAGS)      # the inner loop's press correction, newest fir
 S_ID_OUT = _s.add(7)
 ID_K, ID_LAG, ID_EXTRA, ID_FC, ID_Y0, ID_RISE, ID_K_LAT = range(7)
 S_COMPL = _s.add(3)         # robot 1's grasp compliance in frame m (m/N): C's, or from the identified stiffness
+S_COMPL_BLEND = _s.add(7)   # its change after the identification: from (3), to (3), progress 0..1 (1: done)
 S_PRESS = _s.add(3)         # the operator's press override: target, value now (slewed), rate (N per cycle)
+S_B_TGT = _s.add(3)         # the inner loop's target damping per translation (0: none), reached by _b_slew
 S_REG = _s.add(3)           # the grasp registration: robot 2's TCP from its plan at the weld's first cycle, frame m
+S_REG_T = _s.add(16)        # robot 2's TCP in m as registered (the plan's T_tcp_obj when not registered)
 S_SIZE = _s.size
 LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS, LOOP_X = 0, 6, 12, 18, 24
 LOOP_SIZE = 30
@@ -176,6 +181,7 @@ LOOP_SIZE = 30
 I_SIZE = 15
 # A registration larger than this (m) is not a grasp error but robots away from the plan: it is not applied.
 REG_MAX_M = 0.01
+REG_MAX_RAD = 0.035         # and 2 degrees
 
 
 # ======================================================================================== small algebra
@@ -378,15 +384,28 @@ def register_kernel(C, S, q_fb):
     # the object where robot 1 holds it: T_obj = T1 T_obj_tcp1; robot 2's TCP position in it
     _mat4(T1, 0, C, C_T_OBJ_TCP1, W, 0)
     big = 0.0
+    G = S_REG_T
     for r in range(3):
         d = 0.0
         for c in range(3):
             d += W[4 * c + r] * (T2[4 * c + 3] - W[4 * c + 3])
+        S[G + 4 * r + 3] = d
         S[S_REG + r] = d - C[C_T_TCP_OBJ + 16 + 4 * r + 3]
         big = max(big, abs(S[S_REG + r]))
-    if big > REG_MAX_M:
+        for c in range(3):
+            # R_obj^T R_2: the orientation as grasped (a base rotation error is in it too)
+            S[G + 4 * r + c] = W[r] * T2[c] + W[4 + r] * T2[4 + c] + W[8 + r] * T2[8 + c]
+    S[G + 12], S[G + 13], S[G + 14], S[G + 15] = 0.0, 0.0, 0.0, 1.0
+    # the rotation from the plan's: trace of R_plan^T R_reg = 1 + 2 cos(angle)
+    tr = 0.0
+    for r in range(3):
+        for c in range(3):
+            tr += C[C_T_TCP_OBJ + 16 + 4 * r + c] * S[G + 4 * r + c]
+    if big > REG_MAX_M or tr < 1.0 + 2.0 * math.cos(REG_MAX_RAD):
         for r in range(3):
             S[S_REG + r] = 0.0
+        for a in range(16):
+            S[G + a] = C[C_T_TCP_OBJ + 16 + a]
 
 
 @numba.njit(cache=True)
@@ -511,6 +530,13 @@ def _glive_sync(C, S, I):
     if I[I_ID_STATUS] != ID_OK:
         for a in range(3):
             S[S_COMPL + a] = C[C_COMPLIANCE + a]
+    elif S[S_COMPL_BLEND + 6] < 1.0:
+        u = min(1.0, S[S_COMPL_BLEND + 6] + C[C_LAMBDA] / COMPL_BLEND_S)
+        S[S_COMPL_BLEND + 6] = u
+        w = u * u * (3.0 - 2.0 * u)
+        for a in range(3):
+            c0 = S[S_COMPL_BLEND + a]
+            S[S_COMPL + a] = c0 + (S[S_COMPL_BLEND + 3 + a] - c0) * w
     scheduled = C[C_ID + CID_ON] != 0.0 and I[I_GLIVE] != 0
     for l_ in range(1 if scheduled else 2):
         g = C_GAIN + GAIN_STRIDE * l_
@@ -524,18 +550,30 @@ def _glive_sync(C, S, I):
 
 @numba.njit(cache=True)
 def _set_live_gain(C, S, loop, a, B, wc):
-    """New live gains on one axis for crossover wc (rad/s), bumpless: the integral force B Phi is kept."""
+    """New target damping B on one axis (reached by _b_slew) and the live a, sigma for crossover wc (rad/s)."""
     o = S_GLIVE + 18 * loop
-    B_old = S[o + a]
-    if B <= 0.0 or B_old <= 0.0:
+    if B <= 0.0 or S[o + a] <= 0.0:
         return
-    st = S_LOOP + LOOP_SIZE * loop
-    # The integral restarts: what it gathered while the engage loop was slow (on a soft chain, ~400 times slower
-    # than the scheduled one) is wind-up, and kept as an integral force it overshoots the press by ~10 N.
-    S[st + LOOP_PHI + a] = 0.0
-    S[o + a] = B
+    S[S_B_TGT + a] = B
     S[o + 6 + a] = math.exp(-C[C_LAMBDA] * C[C_ID + CID_MASS_RATIO] * wc)
     S[o + 12 + a] = C[C_LAMBDA] * C[C_ID + CID_INT_RATIO] * wc
+
+
+@numba.njit(cache=True)
+def _b_slew(S):
+    """The inner loop's live damping moves towards its target by at most B_SLEW per cycle (in ratio), keeping the
+    integral force B Phi: a step in B is a step in the correction's velocity, which put the commanded joints at
+    their jerk limit (the engage lowers B by up to ~400x on a soft chain)."""
+    o = S_GLIVE + 18
+    st = S_LOOP + LOOP_SIZE
+    for a in range(3):
+        tgt = S[S_B_TGT + a]
+        B = S[o + a]
+        if tgt <= 0.0 or B <= 0.0 or tgt == B:
+            continue
+        B_new = max(tgt, B * (1.0 - B_SLEW)) if tgt < B else min(tgt, B * (1.0 + B_SLEW))
+        S[st + LOOP_PHI + a] *= B / B_new
+        S[o + a] = B_new
 
 
 @numba.njit(cache=True)
@@ -613,6 +651,8 @@ def _id_reset(C, S, I):
             S[o + 12 + a] = C[g + GAIN_SIGMA + a]
     for a in range(6 * ID_LAGS + ID_LAGS + 7):
         S[S_ID_SUMS + a] = 0.0
+    for a in range(3):
+        S[S_B_TGT + a] = 0.0
     I[I_ID_N] = 0
     I[I_ID_STATUS] = ID_RUNNING if C[C_ID + CID_ON] != 0.0 else ID_OFF
 
@@ -657,8 +697,8 @@ def _id_schedule(C, S, k_press, wc, safety):
         B = k * safety / wc
         B_floor = C[C_ID + CID_K_MIN] / wc
         B = max(B, B_floor)
-        o = S_GLIVE + 18
-        if final or B < S[o + a]:
+        now = S[S_B_TGT + a] if S[S_B_TGT + a] > 0.0 else S[S_GLIVE + 18 + a]
+        if final or B < now:
             _set_live_gain(C, S, 1, a, B, wc)
 
 
@@ -696,8 +736,10 @@ def identify_kernel(C, S, I):
     if S[S_RAMP] < 1.0:
         if excited:
             d, k = _id_best(S)
-            if k > 0.0:
-                _id_schedule(C, S, min(k, C[C_ID + CID_K_MAX]), wc_cfg, C[C_ID + CID_SAFETY])
+            extra = max(0, d - int(C[C_ID + CID_LAG_BASE] + 0.5))
+            wc = min(wc_cfg, C[C_ID_WC + min(extra, ID_LAGS - 1)])
+            if k > 0.0 and wc > 0.0:
+                _id_schedule(C, S, min(k, C[C_ID + CID_K_MAX]), wc, C[C_ID + CID_SAFETY])
         return
     # the ramp is complete: decide
     d, k = _id_best(S)
@@ -721,10 +763,13 @@ def identify_kernel(C, S, I):
     else:
         _id_schedule(C, S, k, wc, 1.0)
         I[I_ID_STATUS] = ID_OK
-        # robot 1's share of the chain's compliance moves the torch with its grasp (see Controller.__init__)
+        # robot 1's share of the chain's compliance moves the torch with its grasp (see Controller.__init__),
+        # blended in on a smoothstep (a step in it is a step in the torch's target: the welder at its jerk limit)
         for a in range(3):
             ka = k if a == 2 else k * C[C_ID + CID_LAT_RATIO]
-            S[S_COMPL + a] = C[C_ID + CID_SHARE] / ka
+            S[S_COMPL_BLEND + a] = S[S_COMPL + a]
+            S[S_COMPL_BLEND + 3 + a] = C[C_ID + CID_SHARE] / ka
+        S[S_COMPL_BLEND + 6] = 0.0
 
 
 @numba.njit(cache=True)
@@ -795,6 +840,8 @@ def update_kernel(C, P, S, I, mode, n_samples):
         _impedance(C, S, 1, S_EPS_I, m, contact_ok)
         if phase == ENGAGING and m != MODE_NONE:
             identify_kernel(C, S, I)
+        if m != MODE_NONE and C[C_ID + CID_ON] != 0.0:
+            _b_slew(S)
         for a in range(6):
             d = S[S_LOOP + LOOP_SIZE + LOOP_E + a]
             S[S_CORR_R1 + a] = d * 0.5
@@ -833,11 +880,12 @@ def update_kernel(C, P, S, I, mode, n_samples):
                     S[T + 4 * r + c] = x0 * Q[0, c] + x1 * Q[1, c] + x2 * Q[2, c]
     for i in range(2):
         G = S_T_TCP_CMD + 16 * i
-        _mat4(S, T, C, C_T_TCP_OBJ + 16 * i, S, G)
+        if i == 0:
+            _mat4(S, T, C, C_T_TCP_OBJ, S, G)
+        else:
+            _mat4(S, T, S, S_REG_T, S, G)  # robot 2's grasp as registered (position and orientation)
         cr = S_CORR_R1 if i == 0 else S_CORR_R2
         x, y, z = S[cr], S[cr + 1], S[cr + 2]
-        if i == 1:
-            x, y, z = x + S[S_REG], y + S[S_REG + 1], z + S[S_REG + 2]
         S[G + 3] += S[T] * x + S[T + 1] * y + S[T + 2] * z
         S[G + 7] += S[T + 4] * x + S[T + 5] * y + S[T + 6] * z
         S[G + 11] += S[T + 8] * x + S[T + 9] * y + S[T + 10] * z

@@ -136,6 +136,8 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
         compute_us = (time.perf_counter_ns() - c0) / 1000.0
         rec.add(t, state, ctrl, plant, inp, compute_us)
         rec.disturbance[rec.n - 1] = disturbance(t)
+        rec.gains[rec.n - 1, :3] = state._s[K.S_GLIVE + 18:K.S_GLIVE + 21]
+        rec.gains[rec.n - 1, 3] = state._s[K.S_ID_OUT + K.ID_K]
         # As a CSP drive: the target ramps from the last one over the interpolation period.
         plant.step(t, q_cmd, period, ramp_from=q_prev)
         q_prev[:] = q_cmd
@@ -146,9 +148,10 @@ def run_lockstep(scenario: Scenario, plan: Plan | None = None, planner: Planner 
         out = state.coord.out
         k = min(state.k, ctrl.n_samples - 1)
         found = [safety.check_forces(mon, lim, state.h_meas, out.h_int_obj, out.h_ext_obj, ctrl.h_m_d[k], cycle),
-                 safety.check_command(mon, lim, state.q_cmd, cycle),
-                 safety.check_torch(lim, ctrl.torch_error_fb_m(state, inp.q_fb_rad), cycle)]
+                 safety.check_command(mon, lim, state.q_cmd, cycle)]
         if state.phase == WELDING:
+            # as the daemon: the torch is watched while it welds
+            found.append(safety.check_torch(lim, ctrl.torch_error_fb_m(state, inp.q_fb_rad), cycle))
             torch_true = rec.torch_true_m()
             if torch_true > lim.max_torch_error_m:
                 found.append(Trip("torch (plant truth)", f"torch {torch_true * 1e3:.2f} mm from the true seam, limit "
@@ -250,6 +253,7 @@ class Recorder:
         self.phase = np.zeros(n, dtype=np.int8)
         self.k = np.zeros(n, dtype=np.int64)
         self.disturbance = np.zeros((n, 6))  # the world wrench the plant applied on the object (Fig. 9)
+        self.gains = np.zeros((n, 4))        # the inner loop's live B on x, y, z and the identified stiffness
 
     def add(self, t, s, ctrl: Controller, plant: CellPlant, inp: CycleInputs, compute_us: float) -> None:
         i, out, k = self.n, s.coord.out, s.k
@@ -291,6 +295,8 @@ class Recorder:
         sc = self._scalars[:n]
         torch = rows[:, sl["tcp_pos_actual"]][:, 6:9] - rows[:, sl["_seam_point"]]
         cols["disturbance"] = self.disturbance[:n]
+        cols["inner_B"] = self.gains[:n, :3]
+        cols["press_stiffness_n_m"] = self.gains[:n, 3]
         cols["outer_correction"] = cols["obj_err"]  # the outer loop's correction (m, rad), issue-facing name
         cols.update({"t": sc[:, 0], "theta": sc[:, 1], "torch_err_m": np.sqrt(np.sum(torch * torch, axis=1)),
                      "contact_force_n": sc[:, 2], "compute_us": sc[:, 3]})
