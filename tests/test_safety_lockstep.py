@@ -196,7 +196,9 @@ CASES = {
                                          "drive transfer1.j1", 1, 1),
     "drive EMCY (transfer1)": (lambda r: r.servos[0].inject_emcy(3, 0x8130), "drive transfer1.j4", 1, 1),
     "frozen TPDO (welder)": (lambda r: setattr(r.servos[2], "frozen", True), "drive welder", 8, 1),
-    "welder axis blocked (torch)": (lambda r: r.servos[2].blocked_axes.__setitem__(0, True), "torch", 400, 2),
+    # the welder's shoulder (joint 2): 150 cycles into the seam it is the joint that moves (0.05 rad in the next
+    # 2 s; the base joint 0.0014 rad, which only the old outer loop's drift into its clamp used to move)
+    "welder axis blocked (torch)": (lambda r: r.servos[2].blocked_axes.__setitem__(1, True), "torch", 400, 2),
 }
 
 
