@@ -30,7 +30,6 @@ from weldctl.paths import DEFAULT_CELL
 # A cycle whose start came this much after the one before (1.5 periods) woke up late: its neighbour's slot ran
 # long or the process stood still.
 LATE_WAKEUP_FACTOR = 1.5
-SETUP_ATTEMPTS = 3
 
 
 def register(subparsers) -> None:
@@ -40,6 +39,8 @@ def register(subparsers) -> None:
     parser.add_argument("--welds", type=int, default=20, metavar="N", help="stop after N welds (default 20)")
     parser.add_argument("--minutes", type=float, metavar="M", help="stop starting welds after M minutes")
     parser.add_argument("--keep", metavar="DIR", help="keep the run's files (plan, telemetry, logs) here")
+    parser.add_argument("--gravity", metavar="FILE", help="wrist-sensor calibration: used instead of running "
+                        "calibrate-ft where the file exists, else written by the calibrate-ft run")
     parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)
@@ -100,7 +101,7 @@ def _run(args, state: dict) -> int:
     sock = work / "weldctl.sock"
     procs: list = []
     welds: list[dict] = []
-    setup_faults: list[str] = []  # enable / calibrate-ft attempts that failed before the first weld
+    setup_faults: list[str] = []  # why enable or calibrate-ft failed before the first weld
     cpus_before = os.sched_getaffinity(0)
     t_start = time.monotonic()
     stopped_by = None
@@ -108,10 +109,16 @@ def _run(args, state: dict) -> int:
         cpus = sorted(cpus_before)
         cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
         say("soak: starting sim-cell and the daemon")  # placed as the demo places them (weldctl/commands/demo.py)
+        # With a calibration at hand the grippers start closed and calibrate-ft is skipped (its fast wrist moves
+        # are the set-up's part most exposed to a stall of either process on a loaded machine).
+        calibrated = bool(args.gravity) and Path(args.gravity).is_file()
+        if calibrated:
+            shutil.copy(args.gravity, work / "gravity.json")
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", args.scenario, "--plan",
                         str(work / "plan"), "--control", str(work / "sim-cell.sock"), "--status-every", "0",
-                        "--released", "--fifo-priority", "0", "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS),
-                        "--cpu", str(cpu_cell)], work / "sim-cell.log", "sim-cell ready", procs)
+                        *([] if calibrated else ["--released"]), "--fifo-priority", "0",
+                        "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS), "--cpu", str(cpu_cell)],
+                       work / "sim-cell.log", "sim-cell ready", procs)
         try:
             os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
         except OSError as exc:
@@ -138,21 +145,20 @@ def _run(args, state: dict) -> int:
                     time.sleep(0.2)
                 raise WeldctlError(f"{label}: still {st['state']} after {STATE_TIMEOUT_S:g} s")
 
-            for attempt in range(SETUP_ATTEMPTS):  # enable and calibrate-ft: set-up, not a weld
-                try:
-                    client.call("enable")
-                    wait_for({"enabled"}, "enable")
+            # Set-up (enable, calibrate-ft) is not retried: after a stop mid-calibration the workpiece is not
+            # where a weld starts from, and one re-grasped there once made the simulated plant diverge.
+            try:
+                client.call("enable")
+                wait_for({"enabled"}, "enable")
+                if not calibrated:
                     calibrate(client, scenario.cell, 10, work / "gravity.json")
-                    break
-                except WeldctlError as exc:
-                    setup_faults.append(str(exc))
-                    say(f"soak: set-up attempt {attempt + 1} failed: {exc}")
-                    if attempt + 1 == SETUP_ATTEMPTS:
-                        raise
-                    wait_for({"fault", "enabled", "disabled", "ready"}, "the stop after a failed set-up",
-                             fault_ok=True)
-                    client.call("reset" if client.call("status")["state"] == "fault" else "disable")
-            sim.call("grasp")
+                    if args.gravity:
+                        shutil.copy(work / "gravity.json", args.gravity)
+            except WeldctlError as exc:
+                setup_faults.append(str(exc))
+                raise
+            if not calibrated:
+                sim.call("grasp")
             while len(welds) < args.welds:
                 if args.minutes is not None and time.monotonic() - t_start > 60.0 * args.minutes:
                     stopped_by = "minutes"
