@@ -170,12 +170,20 @@ def _run(args, state: dict) -> int:
                 t0 = time.monotonic()
                 client.call("record", path=str(tel))
                 try:
-                    client.call("approach")
-                    wait_for({"ready"}, "approach")
+                    if k == 0:  # later welds start where the previous one went back to
+                        client.call("approach")
+                        wait_for({"ready"}, "approach")
                     client.call("weld")
                     wait_for({"welding"}, "engage")
                     wait_for({"releasing"}, "weld")
                     wait_for({"ready"}, "release")
+                    # Back to the start: the seam turned the workpiece a whole turn, which the held approach
+                    # cannot unwind (another turn of the wrists). Open the grippers, a joint move to the plan's
+                    # first sample, close them there (the simulated cell re-captures the grasp: no force step).
+                    sim.call("release")
+                    client.call("approach", joint=True)
+                    wait_for({"ready"}, "back to start")
+                    sim.call("grasp")
                     w["completed"], w["fault"] = True, None
                 except WeldctlError as exc:
                     w["completed"], w["fault"] = False, str(exc)
@@ -202,11 +210,16 @@ def _run(args, state: dict) -> int:
                     tel.unlink(missing_ok=True)
                 welds.append(w)
                 say(_weld_line(w))
-                if not w["completed"]:  # a fault: reset, enable and go on where the cell allows it
+                if not w["completed"]:  # a fault: the stop ends, then reset, enable and the approach again
                     try:
-                        client.call("reset")
-                        client.call("enable")
-                        wait_for({"enabled"}, "enable after a fault")
+                        st = wait_for({"fault", "ready", "enabled", "disabled"}, "the stop", fault_ok=True)
+                        if st["state"] == "fault":
+                            client.call("reset")
+                        if client.call("status")["state"] != "ready":
+                            client.call("enable")
+                            wait_for({"enabled"}, "enable after a fault")
+                            client.call("approach")
+                            wait_for({"ready"}, "approach after a fault")
                     except WeldctlError as exc:
                         stopped_by = f"no recovery from the fault: {exc}"
                         break

@@ -256,7 +256,12 @@ class Daemon:
             q_goal = self.plan.q[0]
             # Holding the workpiece (the flanges stand in the grasp relation), the move is made in object space
             # through the closed chain; free robots make one synchronised joint-space move.
-            self.approach_mode = "object" if is_held(self.kin, self.q_cmd) else "joint"
+            joint = (args or {}).get("joint", False)
+            if not isinstance(joint, bool):
+                raise WeldctlError(f"approach: joint must be true or false, got {joint!r}")
+            # `joint`: the operator has opened the grippers (the flanges still stand in the grasp relation, as
+            # after a weld, whose full turn of the workpiece only a joint move unwinds).
+            self.approach_mode = "object" if not joint and is_held(self.kin, self.q_cmd) else "joint"
             self.approach_error = None
             if self.approach_mode == "object" and self.planner is not None:
                 # Only the request here; the move starts from the cycle that reads the reply (_poll_planner).
