@@ -65,3 +65,21 @@ def test_disable_from_ready_and_reset_from_fault_come_back_disabled(planned):  #
     c2.daemon.command("reset")
     c2.run(n=3)
     assert c2.daemon.state == "disabled" and c2.daemon.fault is None
+
+
+def test_approach_joint_forces_a_joint_move_even_where_the_flanges_hold_the_workpiece(planned):  # noqa: F811
+    """`weldctl soak` goes back to the seam's start with the grippers open: the flanges still stand in the grasp
+    relation there, which alone would pick the held (object-space) approach."""
+    from weldctl.planning.moves import is_held
+
+    c = Cell(*planned)
+    drive_to(c, "ready")
+    d = c.daemon
+    assert is_held(d.kin, d.q_cmd)
+    with pytest.raises(WeldctlError, match="approach: joint must be true or false, got 1"):
+        d.command("approach", {"joint": 1})
+    assert d.state == "ready"
+    d.command("approach", {"joint": True})
+    assert d.approach_mode == "joint"
+    c.run(until="ready")
+    assert d.state == "ready" and d.fault is None
