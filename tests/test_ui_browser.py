@@ -1,6 +1,6 @@
 """`weldctl ui` as an operator uses it: headless Chromium (Playwright) against `weldctl ui` + daemon + sim-cell on
 loopback. The page loads without console errors, the values move, the 3D view draws, a weld runs start to end
-from the page's buttons (recorded as MCAP and read back), STOP stops a second one, a wrong token is refused.
+from the page's buttons (recorded as MCAP and read back), STOP stops one, a wrong token is refused.
 
 Slow (about three minutes) and skipped cleanly without Playwright or Chromium: `python3 -m pip install playwright`
 and `apt-get install chromium`, then `python3 -m pytest -m slow tests/test_ui_browser.py`. Screenshots go to the
@@ -8,6 +8,7 @@ test's directory (printed), or to $WELDCTL_UI_SHOTS when set.
 """
 
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -76,17 +77,54 @@ def _weld_from_the_buttons(page, mcap_path: Path, shots: Path) -> None:
     page.screenshot(path=str(shots / "ui-weld-done.png"))
 
 
+def _stop_a_weld(page, browser, url: str, shots: Path, problems: list) -> None:
+    """A weld stopped from the always-visible STOP (no dialog) two seconds in; the daemon's refusal of a weld in
+    fault, and a viewer with a wrong token refused, on the page; then reset. (After a complete weld the robots
+    stand at the seam's end, and a weld or approach from there is a separate matter: this one comes first.)"""
+    assert "enable: ok" in _command(page, "enable")
+    _wait_state(page, {"enabled"})
+    assert "approach: ok" in _command(page, "approach")
+    _wait_state(page, {"ready"})
+    assert "weld: ok" in _command(page, "weld")
+    _wait_state(page, {"welding"})
+    time.sleep(2.0)
+    if _state(page) != "welding":
+        _wait_state(page, {"welding"})  # raises MachineTrip for a fault of the machine's
+    page.click("#stop")
+    _wait_state(page, {"stopping", "fault"})
+    _wait_state(page, {"fault"})
+    trip = page.locator("#trip").inner_text()
+    if "operator" not in trip:
+        raise MachineTrip(trip)
+    page.screenshot(path=str(shots / "ui-stopped.png"))
+    assert _command(page, "weld") == "weld refused: weld refused in state fault"  # the daemon's own reason
+    viewer = browser.new_page()
+    viewer.on("pageerror", lambda e: problems.append(f"viewer page error: {e}"))
+    viewer.goto(f"{url}#token=not-the-token")
+    viewer.wait_for_function("() => document.getElementById('access').textContent.startsWith('token refused')")
+    reply = _command(viewer, "reset")
+    assert reply.startswith("reset refused: refused: commands need the UI's token"), reply
+    assert _state(page) == "fault"  # unchanged
+    viewer.screenshot(path=str(shots / "ui-viewer-refused.png"))
+    viewer.close()
+    assert "reset: ok" in _command(page, "reset")
+    _wait_state(page, {"disabled"}, fault_grace_s=2.0)
+
+
 def _state(page) -> str:
     return page.locator("#state").inner_text()
 
 
-def _wait_state(page, states, timeout_s=150.0):
-    deadline = time.monotonic() + timeout_s
+def _wait_state(page, states, timeout_s=150.0, fault_grace_s=0.0):
+    """Until the page shows one of `states`; a fault (after fault_grace_s: a reset's reply comes before the
+    page's next push) is the machine's."""
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
     while time.monotonic() < deadline:
         s = _state(page)
         if s in states:
             return s
-        if s == "fault" and "fault" not in states:
+        if s == "fault" and "fault" not in states and time.monotonic() - t0 > fault_grace_s:
             raise MachineTrip(page.locator("#trip").inner_text())
         time.sleep(0.1)
     raise AssertionError(f"state {_state(page)!r}, waited for {states} for {timeout_s} s")
@@ -102,7 +140,7 @@ def _command(page, name: str):
 
 
 @pytest.mark.slow
-def test_operator_welds_from_the_page_stops_a_second_weld_and_a_wrong_token_is_refused(work_dir):
+def test_operator_stops_a_weld_then_welds_one_from_the_page_and_a_wrong_token_is_refused(work_dir):
     from weldctl.runtime import mcap_log
     from weldctl.runtime.ipc import IpcClient
 
@@ -118,7 +156,10 @@ def test_operator_welds_from_the_page_stops_a_second_weld_and_a_wrong_token_is_r
         try:
             page = browser.new_page(viewport={"width": 1500, "height": 1250})
             problems = []
-            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+            # Chromium logs every 4xx response as a console error: the refusals this test provokes are not problems.
+            refusal = re.compile(r"Failed to load resource: the server responded with a status of (403|409)")
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type == "error" and not refusal.search(m.text) else None)
             page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
             page.goto(f"{url}#token={token}")
             page.wait_for_function("() => document.getElementById('access').textContent === 'operator'")
@@ -135,8 +176,12 @@ def test_operator_welds_from_the_page_stops_a_second_weld_and_a_wrong_token_is_r
 
             mcap_path = work_dir / "weld.mcap"
             trips = []  # faults the loaded VM caused (a stalled process: stale feedback, overruns), not the page
+            stopped = False
             for _attempt in range(8):
                 try:
+                    if not stopped:
+                        _stop_a_weld(page, browser, url, shots, problems)
+                        stopped = True
                     _weld_from_the_buttons(page, mcap_path, shots)
                     break
                 except MachineTrip as exc:
@@ -146,39 +191,12 @@ def test_operator_welds_from_the_page_stops_a_second_weld_and_a_wrong_token_is_r
                         assert "reset: ok" in _command(page, "reset")
                     elif _state(page) != "disabled":
                         assert "disable: ok" in _command(page, "disable")
-                    _wait_state(page, {"disabled"})
+                    _wait_state(page, {"disabled"}, fault_grace_s=2.0)
             else:
                 raise AssertionError(f"no weld completed in eight attempts: {trips}")
             print(f"weld completed after {len(trips)} trips of the machine: {trips}")
-
-            # A second weld (back to the seam's start first: after the release the robots stand at its end),
-            # stopped from the always-visible STOP (no dialog).
-            assert "approach: ok" in _command(page, "approach")
-            _wait_state(page, {"ready"})
-            assert "weld: ok" in _command(page, "weld")
-            _wait_state(page, {"welding"})
-            time.sleep(2.0)
-            page.click("#stop")
-            _wait_state(page, {"stopping", "fault"})
-            _wait_state(page, {"fault"})
-            assert "operator" in page.locator("#trip").inner_text()
-            page.screenshot(path=str(shots / "ui-stopped.png"))
-            refused = _command(page, "weld")
-            assert refused == "weld refused: weld refused in state fault"  # the daemon's own reason
-
-            # A viewer with a wrong token watches, but cannot command.
-            viewer = browser.new_page()
-            viewer.on("pageerror", lambda e: problems.append(f"viewer page error: {e}"))
-            viewer.goto(f"{url}#token=not-the-token")
-            viewer.wait_for_function("() => document.getElementById('access').textContent.startsWith('token refused')")
-            reply = _command(viewer, "reset")
-            assert reply.startswith("reset refused: refused: commands need the UI's token"), reply
-            assert _state(page) == "fault"  # unchanged
-            viewer.screenshot(path=str(shots / "ui-viewer-refused.png"))
-            assert "reset: ok" in _command(page, "reset")
-            _wait_state(page, {"disabled"})
             # calibrate is refused by the UI itself unless the cell is enabled (calibrate-ft's own rule).
-            assert "needs enabled" in _command(page, "calibrate")
+            assert "calibrate refused in state ready" in _command(page, "calibrate")
             assert problems == []
         finally:
             browser.close()
