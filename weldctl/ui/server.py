@@ -351,8 +351,7 @@ async def serve(server: UiServer, host: str, port: int, on_ready=None) -> None:
     site = web.TCPSite(runner, host, port)
     await site.start()
     try:
-        sockets = site._server.sockets if site._server is not None else []
-        actual = sockets[0].getsockname()[1] if sockets else port
+        actual = runner.addresses[0][1] if runner.addresses else port  # the one picked for port 0
         shown = f"[{host}]" if ":" in host else host
         if on_ready is not None:
             on_ready(f"http://{shown}:{actual}/")
