@@ -164,6 +164,9 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
     if len(rows) == 0:
         return {"rms_internal_force_error_n": None, "max_internal_force_error_n": None,
                 "max_internal_force_n": None, "rms_torch_error_m": None, "max_torch_error_m": None}
+    # the internal force error as a vector (the lockstep summary's definition), the press (z) alone beside it
+    err_vec = rows[:, 1:4] - np.array([0.0, 0.0, goal_n])
+    err_norm = np.linalg.norm(err_vec, axis=1)
     err = rows[:, 3] - goal_n
     th = np.interp(rows[:, 0], t, theta)
     seam = seam_of(cell.workpiece)
@@ -172,8 +175,9 @@ def weld_truth(path, weld_records: list[dict], cell, goal_n: float) -> dict:
     p_obj = seam.point((th[:, None] + offsets[None]).reshape(-1)).reshape(len(rows), len(offsets), 3)
     p_w = np.einsum("nij,nkj->nki", T[:, :, :3], p_obj) + T[:, None, :, 3]
     d = np.linalg.norm(p_w - rows[:, None, 7:10], axis=2).min(axis=1)
-    return {"rms_internal_force_error_n": float(np.sqrt(np.mean(err**2))),
-            "max_internal_force_error_n": float(np.abs(err).max()),
+    return {"rms_internal_force_error_n": float(np.sqrt(np.mean(err_norm**2))),
+            "max_internal_force_error_n": float(err_norm.max()),
+            "rms_internal_force_error_z_n": float(np.sqrt(np.mean(err**2))),
             "max_internal_force_n": float(np.linalg.norm(rows[:, 1:4], axis=1).max()),
             "rms_torch_error_m": float(np.sqrt(np.mean(d**2))), "max_torch_error_m": float(d.max()),
             "truth_rows": len(rows)}

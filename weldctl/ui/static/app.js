@@ -275,6 +275,14 @@ function render(snap) {
     $("seam").textContent = `${fmt(st.seam_progress_pct)} %`;
     $("seam-bar").style.width = `${Math.max(0, Math.min(100, st.seam_progress_pct))}%`;
     $("torch").textContent = `${fmt(st.torch_error_m * 1000, 3)} mm`;
+    const id = st.identification;
+    if (id) {
+      // what the engage measured and the gains the schedule chose (weldctl/control/schedule.py)
+      $("ident").textContent = id.status === "off" ? "schedule off" :
+        `${id.status}: press ${fmt(id.press_stiffness_n_m / 1000, 1)} kN/m, lag ${id.lag_cycles} cycles`;
+      $("gains").textContent = `B ${fmt(id.inner_B[2], 0)} N s/m, crossover ${fmt(id.crossover_hz, 2)} Hz, ` +
+        `sigma ${fmt(id.inner_sigma[2], 3)}`;
+    }
     $("approach").textContent = (st.approach_mode || "—") + (st.approach_error ? ` — refused: ${st.approach_error}` : "");
     const cal = st.calibration;
     $("calib").textContent = (snap.ui && snap.ui.calibrating ? "running: " : "") +
