@@ -31,8 +31,9 @@ def work_dir(tmp_path):
 @pytest.mark.slow
 def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(work_dir):
     tmp_path = work_dir
-    res = subprocess.run([sys.executable, "-m", "weldctl.cli", "demo", "--json", "--keep", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
+    mcap_path = tmp_path / "demo.mcap"
+    res = subprocess.run([sys.executable, "-m", "weldctl.cli", "demo", "--json", "--keep", str(tmp_path),
+                          "--mcap", str(mcap_path)], capture_output=True, text=True, timeout=600)
     s = json.loads(res.stdout.strip().splitlines()[-1])
     assert res.returncode == 0 and s["completed"], res.stderr[-2000:]
     assert s["exit_codes"] == {"daemon": 0, "sim_cell": 0}
@@ -47,6 +48,14 @@ def test_demo_completes_the_weld_and_telemetry_matches_the_cycle_counter(work_di
     # Every cycle between start and stop of the recording is in the file, none twice, none dropped.
     assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
     assert s["telemetry_dropped"] == 0
+    # The same weld as MCAP, read back with the mcap package's own reader: every topic has one message a cycle.
+    from mcap.reader import make_reader
+
+    with open(mcap_path, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    counts = {ch: n for ch, n in stats.channel_message_counts.items()}
+    assert counts and set(counts.values()) == {len(records)}
+    assert s["mcap"]["records"] == len(records)
     # `status` over the socket answered in every state the weld goes through.
     assert {"enabling", "enabled", "calibrating", "moving", "engaging", "welding", "releasing", "ready"} <= set(
         s["status_states"]), s["status_states"]

@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     parser.add_argument("--config", default=str(DEFAULT_CELL))
     parser.add_argument("--scenario", default="paper")
     parser.add_argument("--plots", metavar="DIR", help="write plots of the daemon's telemetry here")
+    parser.add_argument("--mcap", metavar="FILE", help="also write the daemon's recording of the weld as MCAP here "
+                                                       "(Foxglove, PlotJuggler; weldctl export does the same later)")
     parser.add_argument("--keep", metavar="DIR", help="keep the run's files (plan, telemetry, logs) here")
     parser.add_argument("--fifo-priority", type=int, default=DEMO_FIFO_PRIORITY, metavar="N",
                         help=f"SCHED_FIFO priority of the daemon's cycle (default {DEMO_FIFO_PRIORITY}; 0 = none; "
@@ -415,6 +417,11 @@ def _run(args, state: dict) -> int:
 
             Path(args.plots).mkdir(parents=True, exist_ok=True)
             summary["plots"] = [str(fig12_internal(records, Path(args.plots)))]
+        if args.mcap:
+            from weldctl.runtime.mcap_log import convert
+
+            done = convert(telemetry, args.mcap, args.config)
+            summary["mcap"] = {"path": args.mcap, "records": done["records"], "messages": done["messages"]}
     except (WeldctlError, RuntimeError, OSError) as exc:
         print(f"weldctl demo: {exc}", file=sys.stderr)
         try:  # what the daemon's loop saw, for the post-mortem (it may be gone)
