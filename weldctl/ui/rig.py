@@ -31,17 +31,18 @@ def cell_on_loopback(work: Path):
     cpus = sorted(os.sched_getaffinity(0))
     cpu_daemon, cpu_cell = (cpus[-1], cpus[0]) if len(cpus) >= 2 else (-1, -1)
     cellp = daemon = None
+    procs: list = []  # the demo's bookkeeping of what it started (its signal handler stops them)
     try:
         cellp = _spawn(["sim-cell", "--config", str(cell_path), "--scenario", "paper", "--plan", str(work / "plan"),
                         "--control", str(work / "sim-cell.sock"), "--status-every", "0", "--fifo-priority", "0",
                         "--watchdog-floor-ms", str(DEMO_WATCHDOG_FLOOR_MS), "--cpu", str(cpu_cell)],
-                       work / "sim-cell.log", "sim-cell ready")
+                       work / "sim-cell.log", "sim-cell ready", procs)
         with contextlib.suppress(OSError):  # as the demo runs it (needs privilege)
             os.setpriority(os.PRIO_PROCESS, cellp.pid, SIM_CELL_NICE)
         daemon = _spawn(["daemon", "--config", str(cell_path), "--plan", str(work / "plan"), "--socket",
                          str(work / "weldctl.sock"), "--gravity", str(work / "gravity.json"), "--fifo-priority",
                          "50", "--cpu", str(cpu_daemon)],
-                        work / "daemon.log", "weldctl daemon ready")
+                        work / "daemon.log", "weldctl daemon ready", procs)
         yield work / "weldctl.sock", cell_path
     finally:
         _stop(daemon)
