@@ -356,6 +356,20 @@ def _se3_interp(A, a, B, b, f, dst, d):
 
 # ======================================================================================== estimate
 @numba.njit(cache=True)
+def _tcp_world(C, robot, q, R, p, F, W, out):
+    """Robot `robot`'s TCP in the world from the 18 joints q: T_base_w [R p] T_tcp_flange into out (flat 4x4);
+    R (3,3), p (3,), F and W (16,) are working space."""
+    fk_poe(C, robot, q, 6 * robot, R, p)
+    for i in range(3):
+        for j in range(3):
+            F[4 * i + j] = R[i, j]
+        F[4 * i + 3] = p[i]
+    F[12], F[13], F[14], F[15] = 0.0, 0.0, 0.0, 1.0
+    _mat4(C, C_T_BASE_W + 16 * robot, F, 0, W, 0)
+    _mat4(W, 0, C, C_T_TCP_FL + 16 * robot, out, 0)
+
+
+@numba.njit(cache=True)
 def register_kernel(C, S, q_fb):
     """The closed chain as the grasps made it: robot 2's TCP in the object frame robot 1's TCP implies, less its
     planned place (S_REG, frame m). A base calibration error puts the two grasps a few mm from where the
@@ -369,18 +383,8 @@ def register_kernel(C, S, q_fb):
     W = S[o + 28:o + 44]
     T1 = S[o + 44:o + 60]
     T2 = S[o + 60:o + 76]
-    for i in range(2):
-        fk_poe(C, i, q_fb, 6 * i, R, p)
-        for r in range(3):
-            for c in range(3):
-                F[4 * r + c] = R[r, c]
-            F[4 * r + 3] = p[r]
-        F[12], F[13], F[14], F[15] = 0.0, 0.0, 0.0, 1.0
-        _mat4(C, C_T_BASE_W + 16 * i, F, 0, W, 0)
-        if i == 0:
-            _mat4(W, 0, C, C_T_TCP_FL, T1, 0)
-        else:
-            _mat4(W, 0, C, C_T_TCP_FL + 16, T2, 0)
+    _tcp_world(C, 0, q_fb, R, p, F, W, T1)
+    _tcp_world(C, 1, q_fb, R, p, F, W, T2)
     # the object where robot 1 holds it: T_obj = T1 T_obj_tcp1; robot 2's TCP position in it
     _mat4(T1, 0, C, C_T_OBJ_TCP1, W, 0)
     big = 0.0
@@ -1224,14 +1228,7 @@ def torch_error_kernel(C, P, S, I, q_fb, T_torch_plan_stop):
     W = S[o + 44:o + 60]
     T_obj = S[o + 60:o + 76]
     # robot 1's TCP in the world, then the object where it holds it
-    fk_poe(C, 0, q_fb, 0, R, p)
-    for i in range(3):
-        for j in range(3):
-            F[4 * i + j] = R[i, j]
-        F[4 * i + 3] = p[i]
-    F[12], F[13], F[14], F[15] = 0.0, 0.0, 0.0, 1.0
-    _mat4(C, C_T_BASE_W, F, 0, W, 0)
-    _mat4(W, 0, C, C_T_TCP_FL, T1, 0)
+    _tcp_world(C, 0, q_fb, R, p, F, W, T1)
     _mat4(T1, 0, C, C_T_OBJ_TCP1, T_obj, 0)
     # the deflection the command follows (the filtered one): against the raw reading, a sensor drifting at
     # 200 N/s would put the expected torch ~1 mm ahead of the command within the filter's ~60 ms lag
@@ -1246,13 +1243,7 @@ def torch_error_kernel(C, P, S, I, q_fb, T_torch_plan_stop):
     else:
         k = I[I_K]
         t0, t1, t2 = P[k, P_T_TORCH + 3], P[k, P_T_TORCH + 7], P[k, P_T_TORCH + 11]
-    fk_poe(C, 2, q_fb, 12, R, p)
-    for i in range(3):
-        for j in range(3):
-            F[4 * i + j] = R[i, j]
-        F[4 * i + 3] = p[i]
-    _mat4(C, C_T_BASE_W + 32, F, 0, W, 0)
-    _mat4(W, 0, C, C_T_TCP_FL + 32, T1, 0)
+    _tcp_world(C, 2, q_fb, R, p, F, W, T1)
     d2 = 0.0
     for i in range(3):
         want = T_obj[4 * i] * t0 + T_obj[4 * i + 1] * t1 + T_obj[4 * i + 2] * t2 + po[i]
