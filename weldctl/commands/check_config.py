@@ -99,12 +99,10 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     if not sc.enabled and c.mode != "none":
-        m = [r["fixed"] for r in rep["range"] if "fixed" in r]
         bad = [r for r in rep["range"] if "fixed" in r and not r["fixed"]["stable"]]
         if bad:
             print(f"{args.file}: control.inner.B = {c.inner.B[2]} with control.schedule.enabled = false is unstable "
                   f"from {bad[0]['stiffness_n_m']:.3g} N/m (control.schedule.stiffness_max_n_m = "
                   f"{sc.stiffness_max_n_m:.3g} N/m): enable the schedule or narrow the range", file=sys.stderr)
             return 2
-        del m
     return 0

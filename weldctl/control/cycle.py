@@ -26,6 +26,7 @@ from weldctl.control.impedance import (
     ImpedanceGains,
     ImpedanceState,
 )
+from weldctl.control.loop_model import lowpass_coefficients
 from weldctl.control.schedule import InnerSchedule, inner_schedule
 from weldctl.control.wrench import grasp_matrix, newton_euler, v_sharp, w_dagger
 from weldctl.errors import ConfigError
@@ -68,18 +69,6 @@ def press_profile(control, n_samples: int, period_s: float) -> np.ndarray:
         now += min(max(target[k] - now, -step), step)
         out[k] = now
     return out
-
-
-def lowpass_coefficients(corner_hz: float, period_s: float, where: str) -> np.ndarray:
-    """(p, g) of the bilinear (Tustin, pre-warped) first-order low-pass y_k = p y_k-1 + g (x_k + x_k-1):
-    unit gain at DC, -3 dB at corner_hz, a zero at the Nyquist frequency (where the finite-difference jerk
-    of white noise has most of its power). Raises ConfigError at or above Nyquist."""
-    nyquist_hz = 0.5 / period_s
-    if not 0.0 < corner_hz < nyquist_hz:
-        raise ConfigError(f"{where} = {corner_hz} Hz must be below the controller's Nyquist frequency "
-                          f"{nyquist_hz:g} Hz")
-    w = np.tan(np.pi * corner_hz * period_s)
-    return np.array([(1.0 - w) / (1.0 + w), w / (1.0 + w)])
 
 
 def feedforward_obj(T_m_w: np.ndarray, com_m: np.ndarray, mass_kg: float, I_com: np.ndarray,

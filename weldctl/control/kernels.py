@@ -169,8 +169,7 @@ S_COMPL = _s.add(3)         # robot 1's grasp compliance in frame m (m/N): C's, 
 S_COMPL_BLEND = _s.add(7)   # its change after the identification: from (3), to (3), progress 0..1 (1: done)
 S_PRESS = _s.add(3)         # the operator's press override: target, value now (slewed), rate (N per cycle)
 S_B_TGT = _s.add(3)         # the inner loop's target damping per translation (0: none), reached by _b_slew
-S_REG = _s.add(3)           # the grasp registration: robot 2's TCP from its plan at the weld's first cycle, frame m
-S_REG_T = _s.add(16)        # robot 2's TCP in m as registered (the plan's T_tcp_obj when not registered)
+S_REG_T = _s.add(16)        # the grasp registration: robot 2's TCP in m as grasped (the plan's when not registered)
 S_SIZE = _s.size
 LOOP_PHI, LOOP_V, LOOP_E, LOOP_EPS, LOOP_X = 0, 6, 12, 18, 24
 LOOP_SIZE = 30
@@ -372,7 +371,7 @@ def _tcp_world(C, robot, q, R, p, F, W, out):
 @numba.njit(cache=True)
 def register_kernel(C, S, q_fb):
     """The closed chain as the grasps made it: robot 2's TCP in the object frame robot 1's TCP implies, less its
-    planned place (S_REG, frame m). A base calibration error puts the two grasps a few mm from where the
+    planned place (S_REG_T, frame m). A base calibration error puts the two grasps a few mm from where the
     nominal model has them; commanding the plan from there would load the workpiece by that much at the
     first cycle (at 3e4 N/m, 3 mm is 90 N), so robot 2's goals keep the registered offset and the force loops
     see only what changes along the weld (the error turning with the workpiece)."""
@@ -394,8 +393,7 @@ def register_kernel(C, S, q_fb):
         for c in range(3):
             d += W[4 * c + r] * (T2[4 * c + 3] - W[4 * c + 3])
         S[G + 4 * r + 3] = d
-        S[S_REG + r] = d - C[C_T_TCP_OBJ + 16 + 4 * r + 3]
-        big = max(big, abs(S[S_REG + r]))
+        big = max(big, abs(d - C[C_T_TCP_OBJ + 16 + 4 * r + 3]))
         for c in range(3):
             # R_obj^T R_2: the orientation as grasped (a base rotation error is in it too)
             S[G + 4 * r + c] = W[r] * T2[c] + W[4 + r] * T2[4 + c] + W[8 + r] * T2[8 + c]
@@ -406,8 +404,6 @@ def register_kernel(C, S, q_fb):
         for c in range(3):
             tr += C[C_T_TCP_OBJ + 16 + 4 * r + c] * S[G + 4 * r + c]
     if big > REG_MAX_M or tr < 1.0 + 2.0 * math.cos(REG_MAX_RAD):
-        for r in range(3):
-            S[S_REG + r] = 0.0
         for a in range(16):
             S[G + a] = C[C_T_TCP_OBJ + 16 + a]
 
@@ -690,10 +686,9 @@ def _id_best(S):
 
 
 @numba.njit(cache=True)
-def _id_schedule(C, S, k_press, wc, safety):
+def _id_schedule(C, S, k_press, wc, safety, final):
     """Inner-loop B on the press and lateral translations for stiffness k_press x safety at crossover wc;
-    provisional calls (safety > 1) only ever raise the crossover towards the identified plant."""
-    final = safety == 1.0
+    provisional calls (final False) only ever raise the crossover towards the identified plant."""
     for a in range(3):
         if C[C_GAIN + GAIN_STRIDE + GAIN_RIGID + a] != 0.0:
             continue
@@ -704,6 +699,18 @@ def _id_schedule(C, S, k_press, wc, safety):
         now = S[S_B_TGT + a] if S[S_B_TGT + a] > 0.0 else S[S_GLIVE + 18 + a]
         if final or B < now:
             _set_live_gain(C, S, 1, a, B, wc)
+
+
+@numba.njit(cache=True)
+def _id_extra(C, lag):
+    """The extra delay (cycles) a best-fitting lag means: the lag less the loop's intrinsic one."""
+    return max(0, lag - int(C[C_ID + CID_LAG_BASE] + 0.5))
+
+
+@numba.njit(cache=True)
+def _id_crossover(C, extra):
+    """The scheduled crossover (rad/s) for that extra delay, never above the configured delay's (0: none safe)."""
+    return min(C[C_ID_WC + int(C[C_ID + CID_EXTRA_CFG])], C[C_ID_WC + min(extra, ID_LAGS - 1)])
 
 
 @numba.njit(cache=True)
@@ -735,23 +742,21 @@ def identify_kernel(C, S, I):
             S[o + 5] += y * y
     rise = y - S[out + ID_Y0]
     S[out + ID_RISE] = rise
-    wc_cfg = C[C_ID_WC + int(C[C_ID + CID_EXTRA_CFG])]
     excited = abs(rise) >= C[C_ID + CID_DH_MIN] and n >= C[C_ID + CID_N_MIN]
     if S[S_RAMP] < 1.0:
         if excited:
             d, k = _id_best(S)
-            extra = max(0, d - int(C[C_ID + CID_LAG_BASE] + 0.5))
-            wc = min(wc_cfg, C[C_ID_WC + min(extra, ID_LAGS - 1)])
+            wc = _id_crossover(C, _id_extra(C, d))
             if k > 0.0 and wc > 0.0:
-                _id_schedule(C, S, min(k, C[C_ID + CID_K_MAX]), wc, C[C_ID + CID_SAFETY])
+                _id_schedule(C, S, min(k, C[C_ID + CID_K_MAX]), wc, C[C_ID + CID_SAFETY], False)
         return
     # the ramp is complete: decide
     d, k = _id_best(S)
-    extra = max(0, d - int(C[C_ID + CID_LAG_BASE] + 0.5))
+    extra = _id_extra(C, d)
     S[out + ID_K] = k
     S[out + ID_LAG] = d
     S[out + ID_EXTRA] = extra
-    wc = min(wc_cfg, C[C_ID_WC + min(extra, ID_LAGS - 1)])
+    wc = _id_crossover(C, extra)
     S[out + ID_FC] = wc / (2.0 * math.pi)
     S[out + ID_K_LAT] = k * C[C_ID + CID_LAT_RATIO]
     if not excited:
@@ -765,7 +770,7 @@ def identify_kernel(C, S, I):
     elif wc <= 0.0:
         I[I_ID_STATUS] = ID_DELAY
     else:
-        _id_schedule(C, S, k, wc, 1.0)
+        _id_schedule(C, S, k, wc, 1.0, True)
         I[I_ID_STATUS] = ID_OK
         # robot 1's share of the chain's compliance moves the torch with its grasp (see Controller.__init__),
         # blended in on a smoothstep (a step in it is a step in the torch's target: the welder at its jerk limit)

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+from weldctl.errors import ConfigError
+
 # Frequency grid density: points per decade up to Nyquist.
 _POINTS_PER_DECADE = 400
 _F_LOW_HZ = 1e-3
@@ -81,10 +83,21 @@ class Margins:
                 "gain_margin_db": self.gain_margin_db, "pole_radius": self.pole_radius}
 
 
-def _lowpass_bilinear(corner_hz: float, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """The wrench filter of weldctl/control/cycle.py (lowpass_coefficients) as (num, den) in z^-1."""
-    w = math.tan(math.pi * corner_hz * period_s)
-    p, g = (1.0 - w) / (1.0 + w), w / (1.0 + w)
+def lowpass_coefficients(corner_hz: float, period_s: float, where: str) -> np.ndarray:
+    """(p, g) of the bilinear (Tustin, pre-warped) first-order low-pass y_k = p y_k-1 + g (x_k + x_k-1):
+    unit gain at DC, -3 dB at corner_hz, a zero at the Nyquist frequency (where the finite-difference jerk
+    of white noise has most of its power). Raises ConfigError at or above Nyquist."""
+    nyquist_hz = 0.5 / period_s
+    if not 0.0 < corner_hz < nyquist_hz:
+        raise ConfigError(f"{where} = {corner_hz} Hz must be below the controller's Nyquist frequency "
+                          f"{nyquist_hz:g} Hz")
+    w = np.tan(np.pi * corner_hz * period_s)
+    return np.array([(1.0 - w) / (1.0 + w), w / (1.0 + w)])
+
+
+def wrench_filter_tf(corner_hz: float, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's wrench filter (lowpass_coefficients) as (num, den) in z^-1."""
+    p, g = lowpass_coefficients(corner_hz, period_s, "control.wrench_filter_hz")
     return np.array([g, g]), np.array([1.0, -p])
 
 
@@ -130,12 +143,13 @@ def plant_tf(stiffness_n_m: float, timing: LoopTiming) -> tuple[np.ndarray, np.n
 def open_loop(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming) -> tuple[np.ndarray, np.ndarray]:
     """L(z) = plant * wrench filter * admittance, (num, den) in powers of z^-1."""
     nc, dc = admittance_tf(gains, timing.period_s)
-    nf, df = _lowpass_bilinear(timing.wrench_filter_hz, timing.period_s)
+    nf, df = wrench_filter_tf(timing.wrench_filter_hz, timing.period_s)
     npl, dpl = plant_tf(stiffness_n_m, timing)
     return np.convolve(np.convolve(nc, nf), npl), np.convolve(np.convolve(dc, df), dpl)
 
 
-def _freq(num: np.ndarray, den: np.ndarray, w_rad: np.ndarray) -> np.ndarray:
+def freq_response(num: np.ndarray, den: np.ndarray, w_rad: np.ndarray) -> np.ndarray:
+    """num/den (ascending powers of z^-1) at the normalised frequencies w_rad (rad per sample)."""
     zi = np.exp(-1j * w_rad)  # z^-1 on the unit circle
     return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
 
@@ -152,7 +166,7 @@ def margins(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming) -> Margi
     T = timing.period_s
     f_nyq = 0.5 / T
     f = np.logspace(math.log10(_F_LOW_HZ), math.log10(f_nyq), int(_POINTS_PER_DECADE * math.log10(f_nyq / _F_LOW_HZ)))
-    L = _freq(num, den, 2.0 * math.pi * f * T)
+    L = freq_response(num, den, 2.0 * math.pi * f * T)
     mag = np.abs(L)
     phase = np.unwrap(np.angle(L))
     # At the lowest frequency a (double) integrator loop sits near -90 or -180 deg: bring the unwrapped phase
@@ -207,10 +221,3 @@ def best_crossover(timing: LoopTiming, shape: ScheduleShape, phase_margin_min_de
         if m.ok(phase_margin_min_deg, gain_margin_min_db):
             return float(fc), m
     return None
-
-
-def sensitivity(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming, freq_hz: float) -> float:
-    """|1 / (1 + L)| at freq_hz: the fraction of a force disturbance (k_e x a relative position error) left."""
-    num, den = open_loop(stiffness_n_m, gains, timing)
-    L = _freq(num, den, np.array([2.0 * math.pi * freq_hz * timing.period_s]))[0]
-    return float(abs(1.0 / (1.0 + L)))

@@ -20,7 +20,15 @@ import numpy as np
 
 from weldctl.config import Cell
 from weldctl.control import kernels as K
-from weldctl.control.loop_model import AxisGains, LoopTiming, Margins, ScheduleShape, best_crossover, margins
+from weldctl.control.loop_model import (
+    LoopTiming,
+    Margins,
+    ScheduleShape,
+    best_crossover,
+    freq_response,
+    plant_tf,
+    wrench_filter_tf,
+)
 
 # OptoForce filter codes (docs/PROTOCOLS.md, RDT): the sensor's own low-pass corner per code.
 SENSOR_FILTER_HZ = {0: 0.0, 1: 500.0, 2: 150.0, 3: 50.0, 4: 15.0, 5: 5.0, 6: 1.5}
@@ -61,15 +69,13 @@ def crossover_table(timing: LoopTiming, shape: ScheduleShape, pm_deg: float, gm_
 def intrinsic_lag_cycles(timing: LoopTiming) -> float:
     """The lag (cycles) of squeeze -> force with no extra delay, as the identification's lag search sees it:
     the latch, the drive's ramp, the servo and the filters (low-frequency group delay of the model)."""
-    from weldctl.control.loop_model import _freq, _lowpass_bilinear, plant_tf
-
     t0 = LoopTiming(timing.period_s, 0, timing.servo_bandwidth_hz, timing.servo_damping, timing.wrench_filter_hz,
                     timing.sensor_filter_hz)
     npl, dpl = plant_tf(1.0, t0)
-    nf, df = _lowpass_bilinear(timing.wrench_filter_hz, timing.period_s)
+    nf, df = wrench_filter_tf(timing.wrench_filter_hz, timing.period_s)
     num, den = np.convolve(npl, nf), np.convolve(dpl, df)
     w = np.array([0.01, 0.02]) * 2.0 * math.pi * timing.period_s
-    ph = np.unwrap(np.angle(_freq(num, den, w)))
+    ph = np.unwrap(np.angle(freq_response(num, den, w)))
     return float(-(ph[1] - ph[0]) / (w[1] - w[0]))
 
 
@@ -139,11 +145,6 @@ def inner_schedule(cell: Cell, period_s: float | None = None) -> InnerSchedule:
     c_id[K.CID_REGISTER] = 1.0 if cell.control.register_grasp else 0.0
     c_id_wc = np.array([2.0 * math.pi * f for f, _ in table])
     return InnerSchedule(timing, shape, table, fc, m, lag_base, M, B, sigma, c_id, c_id_wc)
-
-
-def axis_margins(stiffness_n_m: float, gains: AxisGains, timing: LoopTiming) -> Margins:
-    """Margins of one axis with the given gains (fixed or scheduled) against a stiffness."""
-    return margins(stiffness_n_m, gains, timing)
 
 
 def identification_refusal(ident: dict, cell) -> str:
