@@ -479,6 +479,14 @@ class RobotModel:
         """Flange in base frame (4x4) by pinocchio; real-time safe (no I/O), allocates the result."""
         return self._fk_pin(np.asarray(q, dtype=float))
 
+    def flange_in_last_joint(self) -> np.ndarray:
+        """The flange's placement in the last joint's frame (4x4, constant): what a frame tree (the UI's view, MCAP's
+        /tf) needs after the joints' own placements. From the zero pose; not real-time safe (allocates)."""
+        q0 = np.zeros(self.nq)
+        pin.forwardKinematics(self.model, self.data, q0)
+        T_last = self.data.oMi[self.model.njoints - 1].homogeneous
+        return np.linalg.solve(T_last, self.fk_flange(q0))
+
     def poe_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(w (nq,3), r (nq,3), T0 (4,4)): every joint's axis direction and a point on it at q = 0 and the flange
         at q = 0, all in the base frame, as verified against pinocchio at load (copies); None if the chain has

@@ -113,19 +113,13 @@ class _Frames:
     def __init__(self, cell) -> None:
         import pinocchio as pin
 
-        from weldctl.planning.chain import CellKinematics, inv_T
+        from weldctl.cell_kinematics import CellKinematics, inv_T
 
         self._pin = pin
         self.kin = CellKinematics(cell)
         self.names = [r.name for r in cell.robots]
         self._T_obj_flange0 = inv_T(self.kin.T_flange_obj[0])
-        # The flange is fixed in the last joint's frame: its placement there, taken once at the zero pose.
-        self._T_flange_last = []
-        for model in self.kin.models:
-            q0 = np.zeros(model.nq)
-            pin.forwardKinematics(model.model, model.data, q0)
-            T_last = model.data.oMi[model.model.njoints - 1].homogeneous
-            self._T_flange_last.append(np.linalg.solve(T_last, model.fk_flange(q0)))
+        self._T_flange_last = [model.flange_in_last_joint() for model in self.kin.models]
 
     def transforms(self, q18, sec: int, nsec: int) -> list[dict]:
         pin = self._pin

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from weldctl.planning.chain import CellKinematics, inv_T
-from weldctl.seam import SeamGeometry
+from weldctl.cell_kinematics import CellKinematics, inv_T
+from weldctl.seam import seam_of
 
 RING_POINTS = 24
 SEAM_POINTS = 96
@@ -28,13 +28,7 @@ class CellScene:
         self.cell = cell
         self.kin = CellKinematics(cell)
         self._T_obj_flange0 = inv_T(self.kin.T_flange_obj[0])
-        # The flange is fixed in the last joint's frame; its placement there, once.
-        self._T_flange_last = []
-        for model in self.kin.models:
-            q0 = np.zeros(model.nq)
-            pin.forwardKinematics(model.model, model.data, q0)
-            T_last = model.data.oMi[model.model.njoints - 1].homogeneous
-            self._T_flange_last.append(np.linalg.solve(T_last, model.fk_flange(q0)))
+        self._T_flange_last = [model.flange_in_last_joint() for model in self.kin.models]
 
     def static(self) -> dict:
         """Robots (names, roles, joint limits), the workpiece's lines in its frame m, the seam in m."""
@@ -54,7 +48,7 @@ class CellScene:
         for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
             p = np.array([np.cos(a), np.sin(a), 0.0]) * r
             lines.append([(p + R * ez).tolist(), (p + top * ez).tolist()])
-        seam = SeamGeometry(r, R).point(np.linspace(0.0, 2 * np.pi, SEAM_POINTS + 1)).tolist()
+        seam = seam_of(w).point(np.linspace(0.0, 2 * np.pi, SEAM_POINTS + 1)).tolist()
         robots = [{"name": rb.name, "role": rb.role, "pos_min_rad": list(rb.joints.pos_min_rad),
                    "pos_max_rad": list(rb.joints.pos_max_rad)} for rb in self.cell.robots]
         return {"robots": robots, "workpiece_lines_m": lines, "seam_m": seam,
